@@ -21,6 +21,7 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 demo: $(STAMP)
+	@test -f workstation/commands/demo.py || { echo "make demo: the demo is not built yet (issue 7)"; exit 1; }
 	$(BIN)/tfm-workstation demo
 
 lint: $(STAMP)
