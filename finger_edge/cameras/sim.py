@@ -1,0 +1,82 @@
+"""Renders of the simulated finger camera (``tfm/sim/{finger_id}/camera``) as a frame source.
+
+Stamps follow docs/INTERFACES.md "Clocks in simulation": ``capture_wall_ns`` is the
+render's ``stamp_wall_ns``, ``capture_mono_ns`` its ``sim_time_ns``. The lockstep
+sim pairs each published frame with a command, so this source is *lossless*: every
+render becomes one TactileFrame, in order; a render that cannot be buffered is
+counted and logged, never dropped silently.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections import deque
+
+import zenoh
+
+from finger_edge.cameras.base import Camera, RawFrame
+from protocol import keys
+from protocol.images import frame_image
+from protocol.messages import SimCameraFrame
+from protocol.transport import ChannelStats, Subscription
+
+log = logging.getLogger(__name__)
+
+
+class SimCamera(Camera):
+    name = "sim"
+
+    def __init__(self, session: zenoh.Session, finger_id: str, width: int = 640, height: int = 480,
+                 fps: float = 60.0, queue_frames: int = 256) -> None:
+        super().__init__(width, height, fps)
+        self._session = session
+        self._key = keys.sim_camera(finger_id)
+        self._queue: deque[SimCameraFrame] = deque()
+        self._queue_frames = queue_frames
+        self._cond = threading.Condition()
+        self._sub: Subscription | None = None
+        self.overflow = 0  # renders lost because the capture side fell `queue_frames` behind
+        self._size_warned = False
+
+    @property
+    def model(self) -> str:
+        return f"sim ({self._key})"
+
+    @property
+    def lossless(self) -> bool:
+        return True
+
+    @property
+    def stats(self) -> ChannelStats | None:
+        return self._sub.stats if self._sub is not None else None
+
+    def _on_frame(self, msg: SimCameraFrame) -> None:
+        with self._cond:
+            if len(self._queue) >= self._queue_frames:
+                self.overflow += 1
+                log.warning("sim camera: %d renders buffered, dropping the oldest (%d so far)",
+                            len(self._queue), self.overflow)
+                self._queue.popleft()
+            self._queue.append(msg)
+            self._cond.notify()
+
+    def _connect(self) -> None:
+        self._sub = Subscription(self._session, self._key, self._on_frame, expect=SimCameraFrame)
+
+    def _disconnect(self) -> None:
+        if self._sub is not None:
+            self._sub.close()
+            self._sub = None
+
+    def _read(self, timeout_s: float) -> RawFrame | None:
+        with self._cond:
+            if not self._queue and not self._cond.wait_for(lambda: bool(self._queue), timeout_s):
+                return None
+            msg = self._queue.popleft()
+        image = frame_image(msg)
+        if (msg.width, msg.height) != (self.width, self.height) and not self._size_warned:
+            self._size_warned = True
+            log.warning("sim renders are %dx%d, the camera is declared %dx%d: passing them through",
+                        msg.width, msg.height, self.width, self.height)
+        return RawFrame(image, msg.sim_time_ns, msg.stamp_wall_ns)

@@ -1,0 +1,220 @@
+"""Controllers on scripted stem trajectories, contact detection and the control loop."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from protocol.messages import PushSpec, RobotState
+from protocol.settings import ConfigError
+from workstation.control.config import ContactConfig, ControllerConfig, load_control_config
+from workstation.control.contact import ContactTracker, displacement_score
+from workstation.control.controllers import DFPC, PD, ControlInput, OpenLoop, stem_shift_sign
+from workstation.control.loop import ControlLoop, FrameInput, PredictionRequest, SHatPrediction
+from workstation.geometry import quat_from_axis_angle
+
+WIDE = dict(max_rate_rad_s=100.0, max_accel_rad_s2=1e6)  # limits out of the way of the law
+
+
+def script(n: int, start: int, rate: float) -> np.ndarray:
+    """The stem sits at 0.5, then drifts towards the tip by ``rate`` per frame from ``start``."""
+    k = np.arange(n + 20)
+    return 0.5 + rate * np.clip(k - start, 0, None)
+
+
+def test_pd_law_on_a_hand_computed_case() -> None:
+    pd = PD(ControllerConfig(kind="pd", pd_kp=5.0, pd_kd=0.1, **WIDE))
+    a = pd.step(ControlInput(0.0, True, 0.6, 0.5, None, sign=1.0))
+    assert a.raw_rad_s == pytest.approx(-5.0 * 0.1)  # no derivative on the first step
+    b = pd.step(ControlInput(0.1, True, 0.62, 0.5, None, sign=1.0))
+    assert b.raw_rad_s == pytest.approx(-(5.0 * 0.12 + 0.1 * 0.02 / 0.1))
+    c = pd.step(ControlInput(0.2, True, 0.62, 0.5, None, sign=-1.0))
+    assert c.raw_rad_s == pytest.approx(+5.0 * 0.12)  # the geometry sign flips A_t
+
+
+def test_dfpc_law_eq_4_1_4_2() -> None:
+    cfg = ControllerConfig(kind="dfpc", dfpc_kp=(1.0, 2.0, 3.0), dfpc_kd=(0.0, 0.0, 0.5), **WIDE)
+    ctl = DFPC(cfg)
+    s_hat = np.array([0.51, 0.53, 0.56])
+    a = ctl.step(ControlInput(0.0, True, 0.5, 0.45, s_hat, sign=1.0))
+    assert a.error == pytest.approx((0.01, 0.03, 0.06))  # e_i = s_hat_i - s_t
+    assert a.raw_rad_s == pytest.approx(-(0.01 + 0.06 + 0.18))
+    b = ctl.step(ControlInput(0.1, True, 0.5, 0.45, s_hat + np.array([0, 0, 0.02]), sign=1.0))
+    assert b.raw_rad_s == pytest.approx(-(0.01 + 0.06 + 3 * 0.08 + 0.5 * 0.02 / 0.1))
+    ref = DFPC(ControllerConfig(kind="dfpc", dfpc_kp=(1.0,), dfpc_kd=(0.0,),
+                                dfpc_reference="first-contact", **WIDE))
+    c = ref.step(ControlInput(0.0, True, 0.5, 0.45, s_hat, sign=1.0))
+    assert c.error == pytest.approx((0.06, 0.08, 0.11))  # against s_ref
+
+
+def test_dfpc_acts_before_pd_on_a_predicted_drift() -> None:
+    n, start, h, dt = 40, 20, 10, 1 / 60
+    s = script(n, start, 0.004)
+    cfg = dict(dfpc_kp=(0.5,), dfpc_kd=(0.0,), pd_kp=5.0, pd_kd=0.0, stem_shift_sign=1)
+    pd, dfpc, ol = (PD(ControllerConfig(kind="pd", **cfg)), DFPC(ControllerConfig(kind="dfpc", **cfg)),
+                    OpenLoop(ControllerConfig(kind="open-loop")))
+    first: dict[str, int] = {}
+    for k in range(n):
+        s_hat = s[k + 1:k + 1 + h]  # a perfect forward model of the scripted drift
+        for name, ctl in (("pd", pd), ("dfpc", dfpc), ("open-loop", ol)):
+            out = ctl.step(ControlInput(k * dt, True, float(s[k]), 0.5, s_hat, sign=1.0))
+            if abs(out.action_rad_s) > 1e-9 and name not in first:
+                first[name] = k
+                assert out.action_rad_s < 0  # towards the base for a tip-ward drift (g = +1)
+    assert "open-loop" not in first
+    assert first["dfpc"] == start + 1 - h  # acts as soon as the drift enters the horizon
+    assert first["pd"] == start + 1  # reacts once the stem has moved
+    assert first["dfpc"] < first["pd"]
+
+
+def test_saturation_and_rate_limit() -> None:
+    ctl = PD(ControllerConfig(kind="pd", pd_kp=100.0, pd_kd=0.0, max_rate_rad_s=0.5,
+                              max_accel_rad_s2=6.0))
+    actions = [ctl.step(ControlInput(k * 0.01, True, 0.9, 0.5, None, sign=1.0)).action_rad_s
+               for k in range(30)]
+    steps = np.abs(np.diff(actions))
+    assert np.all(steps <= 6.0 * 0.01 + 1e-12)
+    assert min(actions) == pytest.approx(-0.5) and all(a >= -0.5 - 1e-12 for a in actions)
+    out = ctl.step(ControlInput(0.31, False, None, 0.5, None, sign=1.0))
+    assert out.action_rad_s == 0.0 and not out.active  # out of contact: zero at once
+
+
+def test_stem_shift_sign_follows_the_geometry() -> None:
+    level = (0.0, 0.0, 0.0, 1.0)  # finger axis along base +X
+    assert stem_shift_sign(level, +1) == -1.0  # pushing +Y with the tip leading: stem goes to the base
+    assert stem_shift_sign(level, -1) == +1.0
+    turned = quat_from_axis_angle((0, 0, 1), math.pi)  # finger axis along base -X
+    assert stem_shift_sign(turned, +1) == +1.0
+
+
+def test_config_from_toml_and_errors(tmp_path: Path) -> None:
+    good = tmp_path / "c.toml"
+    good.write_text('[controller]\ndfpc_kp = [0.1, 0.2]\nmax_rate_rad_s = 0.3\n'
+                    '[contact]\non_score = 0.1\noff_score = 0.05\n')
+    ctl, contact = load_control_config(good, kind="pd")
+    assert ctl.kind == "pd" and ctl.dfpc_kp == (0.1, 0.2) and contact.on_score == 0.1
+    with pytest.raises(ValueError, match="horizon"):
+        ctl.gains(10)
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[controller]\nmax_rate_rad_s = -1\n")
+    with pytest.raises(ConfigError, match="max_rate_rad_s"):
+        load_control_config(bad)
+    bad.write_text("[contact]\non_score = 0.01\noff_score = 0.02\n")
+    with pytest.raises(ConfigError, match="off_score"):
+        load_control_config(bad)
+
+
+# -- contact and the loop -------------------------------------------------------------
+
+SIZE = 64
+
+
+def stem_image(s: float | None, depth: float = 0.6) -> np.ndarray:
+    """A membrane image: flat grey, plus a pressed band at column s * SIZE when touching."""
+    img = np.full((3, SIZE, SIZE), 0.3, np.float32)
+    if s is not None:
+        c = round(s * (SIZE - 1))
+        img[:, 20:44, max(0, c - 2):c + 3] += depth
+    return np.clip(img, 0.0, 1.0)
+
+
+class CentroidLocator:
+    """Localises by the centroid of |frame - reference| along the image columns."""
+
+    def locate(self, frames: np.ndarray, reference: np.ndarray) -> np.ndarray:
+        diff = np.abs(frames - reference[None]).mean(axis=(1, 2))  # (N, W)
+        cols = np.arange(diff.shape[1])
+        return (diff * cols).sum(axis=1) / np.maximum(diff.sum(axis=1), 1e-9) / (diff.shape[1] - 1)
+
+
+def test_displacement_score_and_tracker() -> None:
+    ref = stem_image(None)
+    assert displacement_score(ref, ref, 0.05) == 0.0
+    # 24 x 5 pressed pixels of 4096: the top 2 % (82 pixels) all lie in the band
+    assert displacement_score(stem_image(0.5), ref, 0.02) == pytest.approx(0.6, abs=1e-6)
+    assert displacement_score(stem_image(0.5), ref, 0.05) == pytest.approx(120 * 0.6 / 205, rel=1e-4)
+    tracker = ContactTracker(ContactConfig(reference_frames=2, on_frames=2, off_frames=2))
+    seq = [None, None, None, 0.5, 0.5, 0.5, None, None, 0.4, 0.4]
+    ups = [tracker.update(stem_image(s)) for s in seq]
+    assert [u.in_contact for u in ups] == [False, False, False, False, True, True, True, False,
+                                           False, True]
+    assert ups[4].first_contact and ups[7].lost and ups[9].regained and not ups[9].first_contact
+
+
+def state_at(t_ns: int, y: float, push: PushSpec | None, push_t_s: float) -> RobotState:
+    return RobotState(robot_id="panda0", seq=0, stamp_wall_ns=t_ns, stamp_mono_ns=t_ns,
+                      position_m=(0.4, y, 0.3), orientation_xyzw=(0.0, 0.0, 0.0, 1.0),
+                      euler_zyx_rad=(0.0, 0.0, 0.0), linear_velocity_m_s=(0.0, 0.0, 0.0),
+                      angular_velocity_rad_s=(0.0, 0.0, 0.0), push_id=1 if push else 0,
+                      push_phase="pushing" if push else "idle", push_t_s=push_t_s, push=push,
+                      yaw_rate_rad_s=0.0)
+
+
+def run_loop(kind: str, s_seq: list[float | None], oracle: bool = True,
+             max_age_ms: float = 100.0) -> tuple[list, list[PredictionRequest]]:
+    push = PushSpec(trajectory="linear", distance_m=0.1, duration_s=2.0, direction=1)
+    requests: list[PredictionRequest] = []
+    period_ns = 16_666_667
+
+    def predictor(req: PredictionRequest) -> SHatPrediction:
+        requests.append(req)
+        k = round(req.capture_ns / period_ns)
+        future = [s_seq[min(k + i, len(s_seq) - 1)] for i in range(1, 11)]
+        return SHatPrediction(np.array([32 / 63 if v is None else v for v in future]))
+
+    loop = ControlLoop(ControllerConfig(kind=kind, dfpc_kp=(0.5,), dfpc_kd=(0.0,), pd_kd=0.0,
+                                        max_frame_age_ms=max_age_ms),
+                       ContactConfig(reference_frames=3), locator=CentroidLocator(),
+                       s_hat_predictor=predictor if oracle else None)
+    results = []
+    for k, s in enumerate(s_seq):
+        t = k * period_ns
+        st = state_at(t, 0.001 * k, push, k * period_ns * 1e-9)
+        frame = FrameInput(seq=k, capture_ns=t, image=stem_image(s),
+                           pose6=np.array([0.4, 0.001 * k, 0.3, 0.0, 0.0, 0.0]),
+                           orientation_xyzw=np.array([0.0, 0.0, 0.0, 1.0]), state=st)
+        results.append(loop.step(frame, now_ns=t + 2_000_000))
+    return results, requests
+
+
+def test_loop_first_contact_sets_s_ref_and_reports_loss() -> None:
+    s_seq: list[float | None] = [None] * 5 + [38 / 63] * 10 + [None] * 5
+    results, _ = run_loop("pd", s_seq)
+    events = [e for r in results for e in r.events]
+    assert "no-contact reference captured" in events
+    first = next(r for r in results if any(e.startswith("contact at") for e in r.events))
+    assert first.seq == 6  # on_frames = 2 consecutive frames
+    assert first.s_ref == pytest.approx(0.6, abs=0.02) and first.pivot == pytest.approx(0.6, abs=0.02)
+    assert any(r.events == ("contact lost",) or "contact lost" in r.events for r in results[15:])
+    assert all(r.yaw_rate_rad_s == 0.0 for r in results if not r.in_contact)
+    assert all(r.valid_for_ms == pytest.approx(50.0, rel=1e-3) for r in results)  # 3 frames at 60 Hz
+
+
+def test_loop_dfpc_acts_before_pd_and_plans_the_push() -> None:
+    base = 32 / 63  # exactly one image column, so the centroid locator has no rounding error
+    drift: list[float | None] = [None] * 5 + [base] * 20 + [base + k / 63 for k in range(1, 16)]
+    dfpc, requests = run_loop("dfpc", drift)
+    pd, _ = run_loop("pd", drift)
+    first_d = next(r.seq for r in dfpc if abs(r.yaw_rate_rad_s) > 1e-6)
+    first_p = next(r.seq for r in pd if abs(r.yaw_rate_rad_s) > 1e-6)
+    assert first_d < first_p
+    assert first_d <= 25 - 10 + 1 and first_p >= 25
+    # with the finger along +X pushing +Y, a tip-ward drift is met by a positive yaw (g = -1)
+    assert next(r.yaw_rate_rad_s for r in dfpc if abs(r.yaw_rate_rad_s) > 1e-6) > 0
+    req = requests[-1]
+    assert req.frames.shape == (5, 3, 64, 64) and req.poses.shape == (15, 6)
+    assert np.all(np.diff(req.poses[5:, 1]) > 0)  # planned poses advance along +Y with the push
+    assert len(dfpc[-1].s_hat) == 10 and len(dfpc[-1].error) == 10
+
+
+def test_loop_never_acts_on_a_stale_frame() -> None:
+    results, _ = run_loop("pd", [None] * 5 + [0.6] * 3 + [0.8] * 5, max_age_ms=1.0)
+    assert all(r.lapsed and r.valid_for_ms == 0.0 and r.yaw_rate_rad_s == 0.0 for r in results)
+
+
+def test_dfpc_needs_a_predictor() -> None:
+    with pytest.raises(ValueError, match="s_hat predictor"):
+        run_loop("dfpc", [None] * 3, oracle=False)

@@ -1,0 +1,189 @@
+"""The closed-loop experiment: trials in the lockstep sim end to end, reproducibility, the
+oracle forward model against the world it rolls forward, tables and plots."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from workstation.cli import main as cli
+from workstation.experiment.config import ExperimentConfig
+from workstation.experiment.metrics import TrialMetrics
+from workstation.experiment.results import ROW_FIELDS, TrialResult, TrialSpec, plan_trials
+from workstation.experiment.tables import render_tables
+
+# A short push keeps each trial to about a second of CPU; contact still comes mid-push.
+SHORT = """
+[experiment]
+linear_duration_s = 1.2
+circular_duration_s = 1.2
+settle_s = 0.15
+"""
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An untrained but complete model folder, small enough for eager inference in a test."""
+    from workstation.models.clm import CLM, CLMConfig
+    from workstation.models.folder import save_model_folder
+    from workstation.models.scaling import PoseScaler
+    from workstation.models.tfm import TFM, TFMConfig
+
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    tfm = TFM(TFMConfig(enc_channels=(4, 8), dec_channels=4)).eval()
+    clm = CLM(CLMConfig(conv_channels=(4, 4), hidden=(8, 4))).eval()
+    scaler = PoseScaler.fit(np.array([[-0.1, -0.1, 0.2, -3.2, -0.6, -0.6], [0.1, 0.1, 0.4, 3.2, 0.6, 0.6]]))
+    return save_model_folder(tmp_path_factory.mktemp("model") / "tiny", tfm=tfm, clm=clm, scaler=scaler)
+
+
+@pytest.fixture
+def short_config(tmp_path: Path) -> Path:
+    p = tmp_path / "short.toml"
+    p.write_text(SHORT)
+    return p
+
+
+def experiment(args: list[str]) -> int:
+    return cli(["experiment", "--no-progress", *args])
+
+
+@pytest.mark.slow
+def test_one_trial_per_controller_runs_to_the_end(tmp_path: Path, tiny_model: Path, short_config: Path) -> None:
+    out = tmp_path / "exp.json"
+    rc = experiment(["--controllers", "open-loop,pd,dfpc,dfpc-oracle", "--trajectories", "linear",
+                     "--scenes", "single", "--zones", "2", "--repeats", "1", "--seed", "3",
+                     "--model", str(tiny_model), "--backend", "eager", "--config", str(short_config),
+                     "--json", str(out), "--plots", str(tmp_path / "plots"),
+                     "--rerun", f"save:{tmp_path / 'exp.rrd'}"])
+    assert rc == 0
+    data = json.loads(out.read_text())
+    assert list(data) == ["seed", "rows"] and data["seed"] == 3
+    rows = data["rows"]
+    assert [r["controller"] for r in rows] == ["open-loop", "pd", "dfpc", "dfpc-oracle"]
+    for r in rows:
+        assert tuple(r) == ROW_FIELDS
+        assert (r["trajectory"], r["scene"], r["zone"], r["trials"]) == ("linear", "single", 2, 1)
+        assert all(math.isfinite(v) for v in r.values() if isinstance(v, float))
+        assert r["max_disp_mean"] > 0.0  # every trial touched the stem
+    cfg = ExperimentConfig()
+    assert [r["comp_ms_mean"] for r in rows] == [cfg.latency_ms(c) for c in
+                                                 ("open-loop", "pd", "dfpc", "dfpc-oracle")]
+    assert rows[0]["action_integral_mean"] == 0.0  # open loop never corrects
+    timings = json.loads((tmp_path / "exp.timings.json").read_text())["measured_compute_ms"]
+    assert set(timings) == {"open-loop", "pd", "dfpc", "dfpc-oracle"}
+    assert all(t["steps"] > 0 and t["p50"] > 0 for t in timings.values())
+    assert (tmp_path / "plots" / "fig_6_4_single_linear.png").stat().st_size > 10_000
+
+    from rerun.chunk import RrdReader
+
+    paths = {str(c.entity_path) for c in RrdReader(str(tmp_path / "exp.rrd")).store().stream()}
+    for c in ("open-loop", "pd", "dfpc", "dfpc-oracle"):
+        assert f"/trials/linear/single/z2/r0/{c}/s_true" in paths, paths
+
+
+@pytest.mark.slow
+def test_the_same_seed_gives_the_same_json(tmp_path: Path, tiny_model: Path, short_config: Path) -> None:
+    def run(seed: int, name: str) -> str:
+        path = tmp_path / name
+        assert experiment(["--controllers", "open-loop,pd,dfpc", "--trajectories", "linear",
+                           "--scenes", "single", "--zones", "1", "--repeats", "1", "--seed", str(seed),
+                           "--model", str(tiny_model), "--backend", "eager",
+                           "--config", str(short_config), "--json", str(path)]) == 0
+        return path.read_text()
+
+    first, second = run(11, "a.json"), run(11, "b.json")
+    assert first == second
+    assert run(12, "c.json") != first  # another seed draws other scenes
+
+
+def test_every_controller_meets_the_same_scenes() -> None:
+    specs = plan_trials(5, ["open-loop", "pd", "dfpc"], ["linear", "circular"], ["single", "cluster"],
+                        [1, 2, 3], 2)
+    assert len(specs) == 3 * 2 * 2 * 3 * 2
+    by_scene: dict[tuple[str, str, int, int], set[tuple[int, int]]] = {}
+    for s in specs:
+        by_scene.setdefault(s.scene_key, set()).add((s.scene_seed, s.direction))
+    assert all(len(v) == 1 for v in by_scene.values())  # one scene per key, whatever the controller
+    assert len({next(iter(v))[0] for v in by_scene.values()}) == len(by_scene)  # and all different
+    assert plan_trials(5, ["pd"], ["linear"], ["single"], [1], 1) != plan_trials(6, ["pd"], ["linear"],
+                                                                                 ["single"], [1], 1)
+
+
+def test_oracle_predicts_what_the_world_then_does() -> None:
+    """Rolled forward over the reference with no correction, the oracle's future s is the s the
+    uncorrected world then has at those frame instants; the world is left as it was."""
+    from workstation.bridge.limits import Limits
+    from workstation.bridge.motion import MotionGenerator
+    from workstation.bridge.watchdog import CommandWatchdog
+    from workstation.experiment.oracle import OracleForwardModel
+    from workstation.experiment.runner import EPOCH_WALL_NS
+    from workstation.sim.scene import SceneConfig
+    from workstation.sim.world import SimWorld
+
+    from protocol.messages import PushSpec
+
+    world = SimWorld(SceneConfig(scene="single", zone=3, seed=4), timestep_s=0.001)
+    limits = Limits()
+    motion = MotionGenerator(limits, CommandWatchdog("panda0", limits.yaw_rate_rad_s,
+                                                     limits.absurd_yaw_rate_rad_s), 0.001)
+    motion.start_push(PushSpec("linear", 0.05, 1.5, 1), 1)
+    oracle = OracleForwardModel(world, motion, horizon=6, frame_rate_hz=60.0, locator=None)
+
+    def step() -> None:
+        _, q = world.finger_pose()
+        out = motion.step(q, EPOCH_WALL_NS + world.steps * 1_000_000)
+        world.step(out.linear_m_s, out.angular_rad_s)
+
+    for _ in range(2000):  # until the stem has been touched for a while
+        step()
+        if world.truth().in_contact and world.steps > 700:
+            break
+    assert world.truth().in_contact
+    before = world.truth().s
+    steps_before = world.steps
+    s_now, future = oracle.future_s(EPOCH_WALL_NS + world.steps * 1_000_000)
+    assert world.steps == steps_before and world.truth().s == before  # untouched
+    assert s_now == before
+    actual = []
+    for k in range(1, 7):
+        while world.steps < steps_before + round(k * 1000 / 60):
+            step()
+        actual.append(world.truth().s)
+    assert np.all(np.isfinite(future))
+    assert np.max(np.abs(future - np.asarray(actual, float))) < 5e-3, (future, actual)
+    assert abs(future[-1] - s_now) > 1e-3  # the stem does move along the finger over the horizon
+
+
+def _result(controller: str, zone: int, max_disp: float, slips: int) -> TrialResult:
+    spec = TrialSpec(controller, "linear", "single", zone, 0, 1, 1)
+    m = TrialMetrics(True, 0.5, 0.5, max_disp, slips, 0.1, 0.0 if controller == "open-loop" else 0.4, False, 50)
+    return TrialResult(spec, m, [0.0], [0.5], [0.0], latency_ms=0.0 if controller == "open-loop" else 18.5)
+
+
+def test_tables_put_the_thesis_numbers_beside_ours() -> None:
+    results = [_result("open-loop", 1, 0.31, 40), _result("pd", 1, 0.21, 20), _result("dfpc", 1, 0.11, 9)]
+    md = render_tables(results)
+    assert "**Table 6.1" in md and "**Table 6.2" in md and "Table 6.3" not in md
+    lines = [ln for ln in md.splitlines() if ln.startswith("| ")]
+    rows = {ln.split(" | ")[0].strip("| "): ln for ln in lines[1:4]}
+    assert "0.31 ± 0.00 | 0.8 ± 0.2" in rows["Open-loop"]  # ours, then thesis Table 6.1 zone 1
+    assert "0.11 ± 0.00 | 0.2 ± 0" in rows["d-FPC"] and "18.50 | 60.49 ± 6" in rows["d-FPC"]
+    assert "| 9.0 ± 0.0 | 5 ± 1.2 |" in rows["d-FPC"]
+
+
+def test_bad_arguments_are_refused_with_a_message(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    with pytest.raises(SystemExit):
+        experiment(["--controllers", "open-loop,mpc"])
+    assert "mpc" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        experiment(["--zones", "4"])
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[experiment]\npd_latency_ms = 1e9\n")
+    assert experiment(["--controllers", "open-loop", "--config", str(bad)]) == 2
+    assert "pd_latency_ms" in capsys.readouterr().err

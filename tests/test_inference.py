@@ -1,0 +1,183 @@
+"""The exported fast path against the eager reference, on the same inputs and weights.
+
+Tolerances (random weights, max abs difference, images in [0, 1], s in [0, 1]):
+onnxruntime f32 and OpenVINO f32 1e-4 on images and s; OpenVINO at its default
+precision (bf16 on an AMX CPU) 1e-2 on images and 5e-3 on s over the whole rollout.
+docs/models.md gives what these come to on trained weights.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from workstation.inference import (
+    EagerPredictor,
+    ExportedPredictor,
+    InferenceError,
+    export_onnx,
+    make_predictor,
+)
+from workstation.models.clm import CLMConfig
+from workstation.models.folder import ModelBundle, random_bundle
+from workstation.models.tfm import TFMConfig
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def bundle() -> ModelBundle:
+    return random_bundle(seed=0)  # the weights bench uses without a model: one export
+
+
+@pytest.fixture(scope="module")
+def small() -> ModelBundle:
+    """The same code at a smaller size (fewer iterations and channels) exports in a fraction
+    of the time: used for the predictor's logic, the full size for accuracy."""
+    return random_bundle(seed=1, tfm_config=TFMConfig(context=3, horizon=4, image_size=32,
+                                                      enc_channels=(16, 32), dec_channels=16),
+                         clm_config=CLMConfig(image_size=32))
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    # One export per test session, shared with test_bench.py (same weights, same key).
+    return tmp_path_factory.getbasetemp() / "tfm-onnx-cache"
+
+
+@pytest.fixture(scope="module")
+def inputs() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(4)
+    # Smooth-ish images (what a membrane looks like) rather than white noise.
+    base = rng.random((1, 3, 8, 8)).astype(np.float32)
+    frames = np.repeat(np.repeat(base, 8, axis=2), 8, axis=3) + 0.05 * rng.random((12, 3, 64, 64))
+    frames = np.clip(frames, 0, 1).astype(np.float32)
+    poses = rng.uniform(-1, 1, (25, 6)).astype(np.float32)
+    reference = frames[:3].mean(axis=0)
+    return frames, poses, reference
+
+
+@pytest.fixture(scope="module")
+def eager(bundle: ModelBundle) -> EagerPredictor:
+    return EagerPredictor(bundle, threads=1)
+
+
+def _compare(fast: ExportedPredictor, eager: EagerPredictor, inputs: tuple[np.ndarray, ...],
+             img_tol: float, s_tol: float) -> None:
+    frames, poses, reference = inputs
+    for i in range(3):  # consecutive windows: the encoding cache is exercised
+        fr, po = frames[i:i + 5], poses[i:i + 15]
+        ref_step, got = eager.step(fr, po, reference), fast.step(fr, po, reference)
+        assert got.pred.shape == (10, 3, 64, 64) and got.s_pred.shape == (10,)
+        assert np.abs(got.pred - ref_step.pred).max() <= img_tol
+        assert np.abs(got.s_pred - ref_step.s_pred).max() <= s_tol
+        assert abs(got.s_now - ref_step.s_now) <= s_tol
+    assert fast.cache.hits == 2 * 4  # after the first step, c - 1 = 4 older frames came from the cache
+    located = fast.locate(frames, reference)  # 12 frames: more than one static CLM batch
+    assert located.shape == (12,)
+    assert np.abs(located - eager.locate(frames, reference)).max() <= s_tol
+
+
+def test_onnxruntime_matches_eager(bundle: ModelBundle, eager: EagerPredictor, cache_dir: Path,
+                                   inputs: tuple[np.ndarray, ...]) -> None:
+    fast = ExportedPredictor(bundle, "onnxruntime", threads=1, cache_dir=cache_dir)
+    assert (fast.backend, fast.precision) == ("onnxruntime", "f32")
+    _compare(fast, eager, inputs, img_tol=1e-4, s_tol=1e-4)
+
+
+def test_openvino_f32_matches_eager(bundle: ModelBundle, eager: EagerPredictor, cache_dir: Path,
+                                    inputs: tuple[np.ndarray, ...]) -> None:
+    fast = ExportedPredictor(bundle, "openvino", precision="f32", threads=1, cache_dir=cache_dir)
+    assert fast.precision == "f32"
+    _compare(fast, eager, inputs, img_tol=1e-4, s_tol=1e-4)
+
+
+def test_openvino_default_precision_matches_eager(bundle: ModelBundle, eager: EagerPredictor,
+                                                  cache_dir: Path, inputs: tuple[np.ndarray, ...]) -> None:
+    fast = make_predictor(bundle, "auto", threads=1, cache_dir=cache_dir)
+    assert isinstance(fast, ExportedPredictor) and fast.backend == "openvino"
+    assert fast.precision in ("bf16", "f32", "f16")
+    _compare(fast, eager, inputs, img_tol=1e-2, s_tol=5e-3)
+
+
+def _small_inputs() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(5)
+    frames = rng.random((12, 3, 32, 32)).astype(np.float32)
+    return frames, rng.uniform(-1, 1, (20, 6)).astype(np.float32), frames[:2].mean(axis=0)
+
+
+@pytest.mark.parametrize("backend", ["onnxruntime", "openvino"])
+def test_predict_matches_eager_and_cache_is_keyed_by_content(small: ModelBundle, cache_dir: Path,
+                                                             backend: str) -> None:
+    frames, poses, reference = _small_inputs()
+    eager = EagerPredictor(small, threads=1)
+    fast = ExportedPredictor(small, backend, precision="f32", threads=1, cache_dir=cache_dir)
+    for i in range(3):
+        got = fast.predict(frames[i:i + 3], poses[i:i + 7])
+        assert got.shape == (4, 3, 32, 32)
+        assert np.abs(got - eager.predict(frames[i:i + 3], poses[i:i + 7])).max() <= 1e-4
+    assert (fast.cache.hits, fast.cache.misses) == (2 * 2, 2)
+    changed = frames[3:6].copy()
+    changed[0] = 1.0 - changed[0]  # an older context frame unlike any the predictor has seen
+    got_step = fast.step(changed, poses[3:10], reference)
+    want = eager.step(changed, poses[3:10], reference)
+    assert np.abs(got_step.pred - want.pred).max() <= 1e-4
+    assert np.abs(got_step.s_pred - want.s_pred).max() <= 1e-4
+    assert fast.cache.misses == 2 + 1
+    assert np.abs(fast.locate(frames[:1], reference) - eager.locate(frames[:1], reference)).max() <= 1e-4
+
+
+def test_exports_are_cached_by_weights(small: ModelBundle, cache_dir: Path) -> None:
+    first = export_onnx(small, cache_dir, graphs=["encoder"])["encoder"]
+    stamp = first.stat().st_mtime_ns
+    again = export_onnx(small, cache_dir, graphs=["encoder"])["encoder"]
+    assert again == first and again.stat().st_mtime_ns == stamp
+    other = random_bundle(seed=12, tfm_config=small.tfm_config, clm_config=small.clm_config)
+    assert other.digest != small.digest
+    other_path = export_onnx(other, cache_dir, graphs=["encoder"])["encoder"]
+    assert other_path.parent != first.parent and small.digest[:20] in first.parent.name
+
+
+def test_bad_inputs_and_backends_are_refused(bundle: ModelBundle, eager: EagerPredictor,
+                                             inputs: tuple[np.ndarray, ...]) -> None:
+    frames, poses, reference = inputs
+    with pytest.raises(InferenceError, match="frames must be"):
+        eager.predict(frames[:4], poses[:15])
+    with pytest.raises(InferenceError, match="poses must be"):
+        eager.predict(frames[:5], poses[:14])
+    bad = poses[:15].copy()
+    bad[3, 2] = np.nan
+    with pytest.raises(InferenceError, match="NaN"):
+        eager.predict(frames[:5], bad)
+    with pytest.raises(InferenceError, match="reference must be"):
+        eager.locate(frames, reference[:, :32])
+    with pytest.raises(InferenceError, match="backend must be one of"):
+        make_predictor(bundle, "tensorrt")
+    with pytest.raises(InferenceError, match="precision must be one of"):
+        make_predictor(bundle, "openvino", precision="int4")
+    with pytest.raises(InferenceError, match="f32 only"):
+        make_predictor(bundle, "eager", precision="bf16")
+
+
+def test_carry_state_option(small: ModelBundle, cache_dir: Path) -> None:
+    """Off by default; when on, a step after a discontinuity is the reference, later ones carry on."""
+    frames, poses, reference = _small_inputs()
+    eager = EagerPredictor(small, threads=1)
+    assert not ExportedPredictor(small, "onnxruntime", threads=1, cache_dir=cache_dir).carry_state
+    fast = ExportedPredictor(small, "onnxruntime", threads=1, cache_dir=cache_dir, carry_state=True)
+    first = fast.step(frames[0:3], poses[0:7], reference)
+    want = eager.step(frames[0:3], poses[0:7], reference)
+    assert np.abs(first.pred - want.pred).max() <= 1e-3
+    assert np.abs(first.s_pred - want.s_pred).max() <= 1e-3
+    carried = fast.step(frames[1:4], poses[1:8], reference)
+    assert fast.resets == 1 and carried.pred.shape == (4, 3, 32, 32)
+    # A carried state has seen frame 0 too, which the reference's window no longer holds.
+    assert np.abs(carried.pred - eager.step(frames[1:4], poses[1:8], reference).pred).max() > 0
+    jumped = fast.step(frames[5:8], poses[5:12], reference)  # frames[4] never came: start again
+    assert fast.resets == 2
+    assert np.abs(jumped.pred - eager.step(frames[5:8], poses[5:12], reference).pred).max() <= 1e-3
+    with pytest.raises(InferenceError, match="carry_state"):
+        make_predictor(small, "eager", carry_state=True)

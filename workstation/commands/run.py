@@ -1,0 +1,149 @@
+"""``tfm-workstation run``: the live controller (sync -> TFM -> CLM -> d-FPC/PD/open loop).
+
+    tfm-workstation run --controller dfpc --model workstation/models/default \\
+        --finger-id finger0 --robot-id panda0 --rerun spawn
+    tfm-workstation run --controller pd --clock sim --rerun save:runs/pd.rrd --duration-s 30
+    tfm-workstation run --controller dfpc --rerun serve --connect tcp/192.168.1.20:7447
+
+Subscribes to the finger's frames and the bridge's robot state, answers every
+frame it acts on with a YawCommand on ``tfm/robot/{robot_id}/cmd`` and publishes
+ControlTelemetry on ``tfm/ctrl/{finger_id}/telemetry``. ``--config FILE`` (TOML)
+takes ``[controller]``, ``[contact]``, ``[sync]`` and ``[zenoh]`` tables; flags win.
+SIGINT/SIGTERM: a zero yaw command, the Rerun file flushed and closed, exit 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from protocol import keys
+from protocol.transport import add_connection_args
+
+log = logging.getLogger(__name__)
+
+
+def add_parser(subparsers: Any) -> None:
+    p = subparsers.add_parser("run", help="live controller: sync, predict, localise, command",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--controller", choices=("open-loop", "pd", "dfpc"),
+                   help="control law (default: [controller] kind, else dfpc)")
+    p.add_argument("--model", type=Path, default=None,
+                   help="model folder (TFM + CLM + scalers; default workstation/models/default)")
+    p.add_argument("--backend", default="auto", choices=("auto", "eager", "openvino", "onnxruntime"),
+                   help="inference backend (default auto: the fastest one built)")
+    p.add_argument("--finger-id", default=keys.DEFAULT_FINGER_ID)
+    p.add_argument("--robot-id", default=keys.DEFAULT_ROBOT_ID)
+    p.add_argument("--sync", choices=("interpolate", "approximate"),
+                   help="frame/pose pairing (default: [sync] policy, else interpolate)")
+    p.add_argument("--clock", choices=("wall", "sim"), default="wall",
+                   help="wall: map the finger's clock by NTP-style probes; sim: the bridge's sim stamps")
+    p.add_argument("--rerun", action="append", default=None, metavar="SPEC",
+                   help="spawn | save:FILE | serve[:PORT] | connect:URL | none; repeatable "
+                        "(default none)")
+    p.add_argument("--duration-s", type=float, default=None,
+                   help="stop after this many seconds (default: until SIGINT/SIGTERM)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads for inference")
+    add_connection_args(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from protocol.settings import ConfigError, load_section
+    from protocol.transport import open_session, settings_from_args
+    from workstation.control.config import load_control_config
+    from workstation.control.loop import ControlLoop, LoopConfig, ModelSHat
+    from workstation.live.models import DEFAULT_MODEL_DIR, ModelMissing, load_models
+    from workstation.live.runner import LiveController
+    from workstation.models.preprocess import to_model_image
+    from workstation.sync import SyncConfig
+    from workstation.viz.rerun_log import RerunLogger, RerunSpec
+
+    if args.duration_s is not None and not args.duration_s > 0:
+        raise ConfigError(f"--duration-s must be > 0, got {args.duration_s}")
+    try:
+        keys.finger_frame(args.finger_id)
+        keys.robot_cmd(args.robot_id)
+        specs = [RerunSpec.parse(s) for s in (args.rerun or ["none"])]
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    controller_cfg, contact_cfg = load_control_config(args.config, args.controller)
+    sync_cfg = load_section(SyncConfig, args.config, "sync")
+    if args.sync:
+        sync_cfg = replace(sync_cfg, policy=args.sync)
+    zenoh_settings = settings_from_args(args)
+
+    model_dir = args.model or DEFAULT_MODEL_DIR
+    kind = controller_cfg.kind
+    predictor: Any = None
+    loop_cfg = LoopConfig()
+    try:
+        bundle, predictor = load_models(model_dir, args.backend, args.threads)
+        loop_cfg = LoopConfig(context=bundle.tfm_config.context, horizon=bundle.tfm_config.horizon)
+        log.info("models from %s (%s, %s)", model_dir, getattr(predictor, "backend", "?"),
+                 getattr(predictor, "precision", "?"))
+    except ModelMissing as exc:
+        if kind == "dfpc":
+            print(f"tfm-workstation run: d-FPC needs a trained TFM and CLM: {exc}. Train one "
+                  "(tfm-workstation train tfm|clm ... --out DIR) and pass --model DIR.", file=sys.stderr)
+            return 2
+        if kind == "pd":
+            print(f"tfm-workstation run: PD needs a CLM to locate the stem: {exc}. Train one "
+                  "(tfm-workstation train clm ... --out DIR) and pass --model DIR.", file=sys.stderr)
+            return 2
+        log.warning("open loop without a model: %s; stem location s_t will not be reported", exc)
+    except (ValueError, RuntimeError) as exc:  # ModelFolderError, InferenceError name the cause
+        print(f"tfm-workstation run: cannot load models from {model_dir}: {exc}", file=sys.stderr)
+        return 2
+
+    s_hat = ModelSHat(predictor, bundle.scaler) if predictor is not None and kind == "dfpc" else None
+    try:
+        loop = ControlLoop(controller_cfg, contact_cfg, locator=predictor, s_hat_predictor=s_hat,
+                           loop_config=loop_cfg)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+    stop = threading.Event()
+
+    def _on_signal(signum: int, _frame: Any) -> None:
+        log.info("signal %d: stopping", signum)
+        stop.set()
+
+    previous = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    viz = RerunLogger(specs, finger_id=args.finger_id, horizon=loop_cfg.horizon)
+    try:
+        with open_session(zenoh_settings) as session:
+            live = LiveController(session, loop, to_model_image=to_model_image,
+                                  finger_id=args.finger_id, robot_id=args.robot_id,
+                                  sync_config=sync_cfg, clock=args.clock, viz=viz,
+                                  controller_name=kind)
+            live.start()
+            log.info("running %s on %s -> %s (sync %s, clock %s)", kind,
+                     keys.finger_frame(args.finger_id), keys.robot_cmd(args.robot_id),
+                     sync_cfg.policy, args.clock)
+            deadline = None if args.duration_s is None else time.monotonic() + args.duration_s
+            try:
+                while not stop.is_set():
+                    remaining = 0.5 if deadline is None else deadline - time.monotonic()
+                    if remaining <= 0:
+                        break
+                    stop.wait(min(0.5, remaining))
+            finally:
+                live.stop()
+            st = live.stats
+            p50 = sorted(st.compute_ms)[len(st.compute_ms) // 2] if st.compute_ms else float("nan")
+            log.info("done: %d frames, %d steps, %d skipped, %d lapsed, %d decode errors, "
+                     "%d bad messages, %d commands, compute p50 %.2f ms", st.frames, st.steps,
+                     st.skipped, st.lapsed, st.decode_errors, live.bad_messages, st.commands, p50)
+    finally:
+        viz.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return 0

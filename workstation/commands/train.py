@@ -1,0 +1,79 @@
+"""``tfm-workstation train tfm|clm``: train a model from recorded episodes into a model folder.
+
+    # the TFM on sim pushes (thesis recipe: L1, Adam 1e-4, clipping, best by validation)
+    tfm-workstation train tfm --data data/sim-train --out runs/m1 --epochs 10 --stride 4 --bf16
+    # the CLM on the calibration set, into the same folder
+    tfm-workstation train clm --data data/sim-calib --out runs/m1 --epochs 30
+    # carry on where a stopped run left off (weights, optimiser, history)
+    tfm-workstation train tfm --data data/sim-train --out runs/m1 --epochs 20 --resume
+
+Uses a GPU when torch sees one (``--device auto``), else the CPU; ``--bf16``
+turns on bf16 autocast (about 3x faster on a CPU with AMX). Writes ``tfm.pt`` /
+``clm.pt`` (best epoch), ``scalers.json``, ``training.json``, the loss-curve PNG
+and a ``*.train_state.pt`` after every epoch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+
+def add_parser(subparsers: Any) -> None:
+    p = subparsers.add_parser("train", help="train the TFM or the CLM", description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("model", choices=("tfm", "clm"))
+    p.add_argument("--data", type=Path, required=True, help="dataset folder of episodes")
+    p.add_argument("--out", type=Path, required=True, help="model folder to write (created if needed)")
+    p.add_argument("--epochs", type=int, default=10, help="total epochs (default 10)")
+    p.add_argument("--batch-size", type=int, default=8, help="default 8")
+    p.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (default 1e-4, thesis)")
+    p.add_argument("--clip-norm", type=float, default=1.0, help="gradient-norm clip (default 1)")
+    p.add_argument("--seed", type=int, default=0, help="split / init / shuffle seed (default 0)")
+    p.add_argument("--val-fraction", type=float, default=0.1, help="held-out share (default 0.1)")
+    p.add_argument("--stride", type=int, default=4, help="TFM: frames between window starts (default 4)")
+    p.add_argument("--contact-only", action="store_true", help="TFM: windows with contact only")
+    p.add_argument("--max-train-windows", type=int, default=0, help="TFM: cap per epoch (0: all)")
+    p.add_argument("--max-val-windows", type=int, default=0, help="TFM: validation subset (0: all)")
+    p.add_argument("--no-identity-init", action="store_true",
+                   help="TFM: plain random init of the skip conv (default: pass-through of the frame)")
+    p.add_argument("--teacher-forcing", action="store_true", help="TFM: true frames after the context")
+    p.add_argument("--bf16", action="store_true", help="bf16 autocast")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: all)")
+    p.add_argument("--fp32-weights", action="store_true", help="store fp32 weights (default fp16)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT's training state")
+    p.add_argument("--cache", type=Path, help="decoded-frame cache folder (default DATA/.cache-64)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from protocol.settings import ConfigError
+    from workstation.data.episode import EpisodeError
+    from workstation.learning.train import TrainConfig, train
+
+    try:
+        cfg = TrainConfig(model=args.model, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+                          clip_norm=args.clip_norm, seed=args.seed, val_fraction=args.val_fraction,
+                          stride=args.stride, contact_only=args.contact_only,
+                          max_train_windows=args.max_train_windows, max_val_windows=args.max_val_windows,
+                          identity_skip_init=not args.no_identity_init, bf16=args.bf16, device=args.device,
+                          threads=args.threads, teacher_forcing=args.teacher_forcing,
+                          fp16_weights=not args.fp32_weights, progress=not args.no_progress)
+    except ValueError as exc:
+        raise ConfigError(f"train: {exc}") from None
+    try:
+        record = train(args.data, args.out, cfg, resume=args.resume, cache=args.cache)
+    except (EpisodeError, ValueError) as exc:
+        raise ConfigError(f"train: {exc}") from None
+    final = record.get("final", {})
+    print(json.dumps({"model": args.model, "out": str(args.out), "epochs": record["epochs"],
+                      "best_epoch": record["best_epoch"], "best_val_loss": record["best_val_loss"],
+                      "seconds_per_epoch": record["seconds_per_epoch"], "final": final}))
+    return 0

@@ -1,0 +1,105 @@
+"""The ``[controller]`` and ``[contact]`` tables: gains, limits and thresholds (frozen, from TOML)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+from protocol.settings import load_section
+
+CONTROLLERS = ("open-loop", "pd", "dfpc")
+REFERENCES = ("current", "first-contact")
+
+
+def _gains(values: tuple[float, ...], name: str) -> None:
+    if not values or not all(math.isfinite(v) for v in values):
+        raise ValueError(f"{name} must be a non-empty list of finite numbers, got {values}")
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Gains and limits of the residual yaw-rate controllers (thesis eq. 4.1-4.2, section 4.5)."""
+
+    kind: str = "dfpc"  # open-loop | pd | dfpc
+    # d-FPC: one gain per horizon step i = 1..h; a single value is used for every step.
+    dfpc_kp: tuple[float, ...] = (0.5,)  # rad/s per unit of s, per horizon step
+    dfpc_kd: tuple[float, ...] = (0.005,)  # rad per unit of s, per horizon step
+    dfpc_reference: str = "current"  # current: e_i = s_hat_i - s_t (eq. 4.1); first-contact: - s_ref
+    # PD tactile servo on e = s_t - s_ref
+    pd_kp: float = 5.0  # rad/s per unit of s
+    pd_kd: float = 0.05  # rad per unit of s
+    # limits applied to A_t before it is sent (the bridge limits again)
+    max_rate_rad_s: float = 0.6  # saturation of |A_t|
+    max_accel_rad_s2: float = 8.0  # rate limit: |A_t - A_{t-1}| <= this * dt
+    # +1: positive yaw about base Z moves the stem towards the tip; -1 towards the base;
+    # 0: derive it from the finger's orientation and the push direction (docs/controller.md).
+    stem_shift_sign: int = 0
+    valid_frames: float = 3.0  # a command stays valid this many frame periods
+    max_frame_age_ms: float = 100.0  # an older frame is never acted on (command lapses)
+    max_derivative_dt_s: float = 0.2  # longer gaps between frames: derivative term off
+
+    def __post_init__(self) -> None:
+        if self.kind not in CONTROLLERS:
+            raise ValueError(f"kind must be one of {CONTROLLERS}, got {self.kind!r}")
+        if self.dfpc_reference not in REFERENCES:
+            raise ValueError(f"dfpc_reference must be one of {REFERENCES}, got {self.dfpc_reference!r}")
+        _gains(self.dfpc_kp, "dfpc_kp")
+        _gains(self.dfpc_kd, "dfpc_kd")
+        for name in ("pd_kp", "pd_kd"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"{name} must be finite")
+        for name in ("max_rate_rad_s", "max_accel_rad_s2", "valid_frames", "max_frame_age_ms",
+                     "max_derivative_dt_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.stem_shift_sign not in (-1, 0, 1):
+            raise ValueError(f"stem_shift_sign must be -1, 0 or 1, got {self.stem_shift_sign}")
+
+    def gains(self, horizon: int) -> tuple[list[float], list[float]]:
+        """(kp_i, kd_i) for i = 1..horizon; a one-element list broadcasts."""
+        out = []
+        for name, values in (("dfpc_kp", self.dfpc_kp), ("dfpc_kd", self.dfpc_kd)):
+            if len(values) == 1:
+                out.append([values[0]] * horizon)
+            elif len(values) == horizon:
+                out.append(list(values))
+            else:
+                raise ValueError(f"{name} has {len(values)} gains, the model's horizon is {horizon}")
+        return out[0], out[1]
+
+
+@dataclass(frozen=True)
+class ContactConfig:
+    """First contact / contact loss from the marker displacement against a no-contact frame."""
+
+    reference_frames: int = 5  # frames averaged into the no-contact reference at start
+    top_fraction: float = 0.05  # score = mean of this largest fraction of |frame - reference| pixels
+    # Measured on the sim renderer through finger-edge's JPEG: ~0.006 untouched, 0.03 a few
+    # frames (~0.02 N) after the touch, 0.1-0.14 pressed (docs/controller.md).
+    on_score: float = 0.03  # score (images in [0, 1]) at or above which the stem touches
+    off_score: float = 0.015  # score below which the stem has let go (hysteresis)
+    on_frames: int = 2  # consecutive frames above on_score to declare contact
+    off_frames: int = 3  # consecutive frames below off_score to declare contact lost
+    slip_rate_per_s: float = 1.0  # |ds/dt| above this is a slip instance (thesis metric II, gamma)
+
+    def __post_init__(self) -> None:
+        if self.reference_frames < 1 or self.on_frames < 1 or self.off_frames < 1:
+            raise ValueError("reference_frames, on_frames and off_frames must be >= 1")
+        if not 0.0 < self.top_fraction <= 1.0:
+            raise ValueError(f"top_fraction must be in (0, 1], got {self.top_fraction}")
+        if not 0.0 <= self.off_score < self.on_score:
+            raise ValueError(f"need 0 <= off_score < on_score, got {self.off_score}, {self.on_score}")
+        if self.slip_rate_per_s <= 0:
+            raise ValueError(f"slip_rate_per_s must be > 0, got {self.slip_rate_per_s}")
+
+
+def load_control_config(path: str | Path | None, kind: str | None = None
+                        ) -> tuple[ControllerConfig, ContactConfig]:
+    """``[controller]`` and ``[contact]`` from a TOML file; ``kind`` (the CLI flag) wins."""
+    from dataclasses import replace
+
+    controller = load_section(ControllerConfig, path, "controller")
+    if kind is not None:
+        controller = replace(controller, kind=kind)
+    return controller, load_section(ContactConfig, path, "contact")

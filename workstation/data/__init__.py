@@ -1,0 +1,1 @@
+"""Recorded episodes, the calibration set, and training windows built from them."""

@@ -1,0 +1,302 @@
+"""Training windows from recorded episodes, through a pre-decoded uint8 cache.
+
+Decoding JPEGs and resizing is done once per dataset folder into a cache
+(``<data>/.cache-64/``: ``frames.npy`` uint8 (N, 3, 64, 64), ``poses.npy``
+float64 (N, 6) at each frame's capture time, ``s_true.npy`` float32 (N,) with
+NaN where unknown or out of contact, ``index.json``), opened as memory maps, so
+a training step only slices arrays. Splits are by episode, never by window,
+and a seed fixes them.
+
+    cache = FrameCache.build(Path("data/sim-train"))
+    split = split_episodes(cache.episode_names, seed=0, val_fraction=0.1)
+    scaler = fit_scaler(cache, split.train)
+    train = WindowDataset(cache, split.train, scaler, stride=4)
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import random
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from protocol import DecodeError, decode
+from protocol.images import frame_image
+from protocol.messages import RobotState, TactileFrame
+from workstation.data.episode import EpisodeError, list_episodes, read_episode
+from workstation.data.sync import poses_at
+
+log = logging.getLogger(__name__)
+
+CACHE_VERSION = 1
+IMAGE_SIZE = 64
+CONTEXT = 5
+HORIZON = 10
+WINDOW = CONTEXT + HORIZON
+
+
+def _signature(folders: Sequence[Path]) -> str:
+    h = hashlib.sha256()
+    for f in folders:
+        h.update(f.name.encode())
+        for name in ("meta.json", "frames.rec", "state.rec", "truth.rec"):
+            p = f / name
+            h.update(str(p.stat().st_size if p.exists() else -1).encode())
+    return h.hexdigest()
+
+
+@dataclass(frozen=True)
+class EpisodeSlice:
+    name: str
+    start: int  # first row in the cache arrays
+    count: int  # frames
+    reference: int  # row of the no-contact reference frame (CLM input is frame - reference)
+    meta: dict[str, Any]
+
+
+def _episode_arrays(folder: Path) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.float64],
+                                           npt.NDArray[np.float32], npt.NDArray[np.float32],
+                                           dict[str, Any], int]:
+    from workstation.models.preprocess import to_model_image
+
+    ep = read_episode(folder)
+    frames: list[TactileFrame] = []
+    bad = 0
+    for rec in ep.frames:
+        try:
+            msg = decode(rec["msg"])
+        except (DecodeError, KeyError, TypeError):
+            bad += 1
+            continue
+        if isinstance(msg, TactileFrame):
+            frames.append(msg)
+    states: list[RobotState] = []
+    for rec in ep.state:
+        try:
+            msg = decode(rec["msg"])
+        except (DecodeError, KeyError, TypeError):
+            bad += 1
+            continue
+        if isinstance(msg, RobotState):
+            states.append(msg)
+    if bad:
+        log.warning("%s: %d undecodable records skipped", folder.name, bad)
+    frames.sort(key=lambda f: f.capture_wall_ns)
+    n = len(frames)
+    images = np.zeros((n, 3, IMAGE_SIZE, IMAGE_SIZE), np.uint8)
+    for i, f in enumerate(frames):
+        images[i] = np.rint(to_model_image(frame_image(f)) * 255.0).astype(np.uint8)
+    # The finger's wall clock mapped onto the robot's, if the recorder measured an offset.
+    offset = int(ep.meta.get("finger_to_robot_clock_ns", 0))
+    stamps = np.array([f.capture_wall_ns + offset for f in frames], np.int64)
+    if states and n:
+        poses = poses_at(stamps, np.array([s.stamp_wall_ns for s in states], np.int64),
+                         np.array([s.position_m for s in states], float),
+                         np.array([s.orientation_xyzw for s in states], float))
+    else:
+        poses = np.zeros((n, 6))
+    s_true = np.full(n, np.nan, np.float32)
+    force = np.zeros(n, np.float32)
+    reference = 0
+    if ep.truth and n:
+        t_stamp = np.array([int(t["stamp_wall_ns"]) for t in ep.truth], np.int64)
+        order = np.argsort(t_stamp)
+        t_stamp = t_stamp[order]
+        truth = [ep.truth[i] for i in order]
+        j = np.clip(np.searchsorted(t_stamp, stamps), 0, len(t_stamp) - 1)
+        j_prev = np.clip(j - 1, 0, len(t_stamp) - 1)
+        pick = np.where(np.abs(t_stamp[j_prev] - stamps) < np.abs(t_stamp[j] - stamps), j_prev, j)
+        contact = np.zeros(n, bool)
+        for i, k in enumerate(pick):
+            rec = truth[int(k)]
+            if abs(int(t_stamp[k]) - int(stamps[i])) > 8_000_000:  # over half a 60 Hz period: no match
+                continue
+            if rec.get("in_contact") and rec.get("contact_s") is not None:
+                s_true[i] = float(rec["contact_s"])
+                contact[i] = True
+            force[i] = float(rec.get("normal_force_n", 0.0))
+        free = np.flatnonzero(~contact)
+        reference = int(free[0]) if len(free) else 0
+    return images, poses, s_true, force, ep.meta, reference
+
+
+class FrameCache:
+    """The decoded frames, poses and ground truth of every episode in a folder."""
+
+    def __init__(self, folder: Path) -> None:
+        index = json.loads((folder / "index.json").read_text())
+        if index.get("version") != CACHE_VERSION:
+            raise EpisodeError(f"{folder}: cache version {index.get('version')}, expected {CACHE_VERSION}")
+        self.folder = folder
+        self.index = index
+        self.episodes = [EpisodeSlice(**e) for e in index["episodes"]]
+        self.frames: npt.NDArray[np.uint8] = np.load(folder / "frames.npy", mmap_mode="r")
+        self.poses: npt.NDArray[np.float64] = np.load(folder / "poses.npy")
+        self.s_true: npt.NDArray[np.float32] = np.load(folder / "s_true.npy")
+        self.force: npt.NDArray[np.float32] = np.load(folder / "force.npy")
+
+    @property
+    def episode_names(self) -> list[str]:
+        return [e.name for e in self.episodes]
+
+    def episode(self, name: str) -> EpisodeSlice:
+        for e in self.episodes:
+            if e.name == name:
+                return e
+        raise KeyError(name)
+
+    @staticmethod
+    def default_folder(data: Path) -> Path:
+        return data / f".cache-{IMAGE_SIZE}"
+
+    @classmethod
+    def build(cls, data: Path, cache: Path | None = None, include_incomplete: bool = True,
+              progress: bool = False) -> FrameCache:
+        """Open the cache of ``data``, (re)building it if the episodes changed."""
+        folders = list_episodes(data)
+        if not folders:
+            raise EpisodeError(f"{data}: no episodes (folders with meta.json)")
+        cache = cache or cls.default_folder(data)
+        sig = _signature(folders)
+        index_path = cache / "index.json"
+        if index_path.exists():
+            try:
+                old = json.loads(index_path.read_text())
+                if old.get("signature") == sig and old.get("version") == CACHE_VERSION \
+                        and old.get("include_incomplete") == include_incomplete:
+                    return cls(cache)
+            except json.JSONDecodeError:
+                pass
+        cache.mkdir(parents=True, exist_ok=True)
+        parts = []
+        it: Any = folders
+        if progress:
+            from tqdm import tqdm
+            it = tqdm(folders, desc="decode episodes", unit="ep")
+        for f in it:
+            images, poses, s_true, force, meta, ref = _episode_arrays(f)
+            if not include_incomplete and meta.get("status") != "complete":
+                continue
+            if len(images) == 0:
+                continue
+            parts.append((f.name, images, poses, s_true, force, meta, ref))
+        total = sum(len(p[1]) for p in parts)
+        frames = np.lib.format.open_memmap(cache / "frames.npy.tmp", mode="w+", dtype=np.uint8,
+                                           shape=(total, 3, IMAGE_SIZE, IMAGE_SIZE))
+        poses_all = np.zeros((total, 6))
+        s_all = np.full(total, np.nan, np.float32)
+        f_all = np.zeros(total, np.float32)
+        episodes = []
+        row = 0
+        for name, images, poses, s_true, force, meta, ref in parts:
+            n = len(images)
+            frames[row:row + n] = images
+            poses_all[row:row + n] = poses
+            s_all[row:row + n] = s_true
+            f_all[row:row + n] = force
+            keep = {k: meta[k] for k in ("kind", "scene", "zone", "trajectory", "direction", "seed",
+                                          "status", "finger_id", "controller") if k in meta}
+            episodes.append({"name": name, "start": row, "count": n, "reference": row + ref, "meta": keep})
+            row += n
+        frames.flush()
+        del frames
+        (cache / "frames.npy.tmp").replace(cache / "frames.npy")
+        np.save(cache / "poses.npy", poses_all)
+        np.save(cache / "s_true.npy", s_all)
+        np.save(cache / "force.npy", f_all)
+        index_path.write_text(json.dumps({"version": CACHE_VERSION, "signature": sig,
+                                          "include_incomplete": include_incomplete,
+                                          "image_size": IMAGE_SIZE, "episodes": episodes}, indent=1))
+        return cls(cache)
+
+
+@dataclass(frozen=True)
+class Split:
+    train: list[str]
+    val: list[str]
+    test: list[str]
+
+    def to_json(self) -> dict[str, list[str]]:
+        return {"train": self.train, "val": self.val, "test": self.test}
+
+
+def split_episodes(names: Sequence[str], seed: int, val_fraction: float = 0.1,
+                   test_fraction: float = 0.0) -> Split:
+    """A seeded split of episode names; each split gets at least one episode when asked for."""
+    if not 0.0 <= val_fraction < 1.0 or not 0.0 <= test_fraction < 1.0 \
+            or val_fraction + test_fraction >= 1.0:
+        raise ValueError(f"fractions val={val_fraction} test={test_fraction} must be in [0, 1) "
+                         "and sum to less than 1")
+    order = sorted(names)
+    random.Random(seed).shuffle(order)
+    n = len(order)
+    n_test = max(1, round(n * test_fraction)) if test_fraction > 0 else 0
+    n_val = max(1, round(n * val_fraction)) if val_fraction > 0 else 0
+    if n_test + n_val >= n:
+        raise ValueError(f"{n} episodes are too few for a val/test split of {n_val}+{n_test}")
+    return Split(train=sorted(order[n_test + n_val:]), val=sorted(order[n_test:n_test + n_val]),
+                 test=sorted(order[:n_test]))
+
+
+def fit_scaler(cache: FrameCache, episodes: Sequence[str]) -> Any:
+    """A min-max PoseScaler fitted on the poses of ``episodes`` only (the training split)."""
+    from workstation.models.scaling import PoseScaler
+
+    rows = np.concatenate([cache.poses[e.start:e.start + e.count]
+                           for e in (cache.episode(n) for n in episodes)])
+    return PoseScaler.fit(rows)
+
+
+class WindowDataset(torch.utils.data.Dataset[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]):
+    """Windows of ``window`` consecutive frames of one episode.
+
+    Item: ``frames`` float32 (window, 3, 64, 64) in [0, 1], ``poses`` float32
+    (window, 6) scaled, ``s_true`` float32 (window,) (NaN where unknown).
+    ``contact_only`` keeps windows with at least one frame in contact.
+    """
+
+    def __init__(self, cache: FrameCache, episodes: Sequence[str], scaler: Any,
+                 window: int = WINDOW, stride: int = 1, contact_only: bool = False) -> None:
+        if window < 2 or stride < 1:
+            raise ValueError(f"window must be >= 2 and stride >= 1, got {window}, {stride}")
+        self.cache = cache
+        self.window = window
+        self.starts: list[int] = []
+        self.episode_of: list[str] = []
+        for name in episodes:
+            e = cache.episode(name)
+            for k in range(0, e.count - window + 1, stride):
+                row = e.start + k
+                if contact_only and not np.isfinite(cache.s_true[row:row + window]).any():
+                    continue
+                self.starts.append(row)
+                self.episode_of.append(name)
+        self.poses_scaled = np.asarray(scaler.transform(cache.poses), np.float32) if len(cache.poses) \
+            else np.zeros((0, 6), np.float32)
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    def __getitem__(self, i: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        r = self.starts[i]
+        frames = torch.from_numpy(np.asarray(self.cache.frames[r:r + self.window], np.float32) / 255.0)
+        poses = torch.from_numpy(self.poses_scaled[r:r + self.window])
+        s_true = torch.from_numpy(np.asarray(self.cache.s_true[r:r + self.window], np.float32))
+        return frames, poses, s_true
+
+
+def windows_loader(ds: WindowDataset, batch_size: int, shuffle: bool, seed: int,
+                   drop_last: bool = False) -> torch.utils.data.DataLoader[Any]:
+    """Single-process loader: slicing the memmap is far cheaper than a TFM step."""
+    g = torch.Generator()
+    g.manual_seed(seed)
+    return torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=shuffle, generator=g,
+                                       drop_last=drop_last, num_workers=0)

@@ -1,0 +1,251 @@
+"""Record episodes by driving the simulated world in-process (much faster than over Zenoh).
+
+Each episode draws a scene (single or cluster, zone 1-3, direction +-1) and a
+reference push (linear or circular) from ``(seed, episode)``, runs the shared
+motion generator at the world's timestep with a smooth random residual yaw-rate
+sequence fed through the same command watchdog a controller's YawCommands go
+through (so the data covers the actions a controller will take), and writes:
+
+- a RobotState every timestep (1 kHz), as the bridge publishes them;
+- a TactileFrame every 1/60 s of sim time, the render JPEG-encoded exactly as the
+  edge agent does (``finger-edge run --source sim``: capture stamps = the sim stamps);
+- the ground truth of every rendered frame.
+
+The episode files are the same as a live recording's (``workstation.data.episode``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from protocol.clock import wall_ns
+from protocol.images import encode_jpeg
+from protocol.messages import PushSpec, RobotState, TactileFrame, YawCommand
+from workstation.data.episode import EpisodeWriter
+from workstation.data.recorder import software_version
+from workstation.geometry import quat_to_euler_zyx
+
+log = logging.getLogger(__name__)
+
+TRUTH_FIELDS = ("seq", "sim_time_ns", "stamp_wall_ns", "in_contact", "contact_s", "normal_force_n",
+                "contact_lost", "push_id")
+
+
+@dataclass(frozen=True)
+class SimRecordConfig:
+    """The ``[record]`` table for ``record --backend sim``."""
+
+    finger_id: str = "finger0"  # ids written into the messages, as the sim bridge would
+    robot_id: str = "panda0"
+    frame_rate_hz: float = 60.0  # tactile camera rate, sim time
+    timestep_s: float = 0.001  # world step = RobotState period (1 kHz)
+    jpeg_quality: int = 90  # the edge agent's default JPEG quality
+    cluster_fraction: float = 0.5  # share of cluster scenes (the rest single stems)
+    circular_fraction: float = 0.5  # share of circular pushes (the rest linear)
+    push_distance_m_range: tuple[float, float] = (0.04, 0.06)  # along base Y, approach gap included
+    push_duration_s_range: tuple[float, float] = (1.6, 2.6)  # whole bang-bang profile
+    circular_rise_m_range: tuple[float, float] = (0.004, 0.012)  # circular: Z rise at the end
+    circular_roll_rad_range: tuple[float, float] = (0.05, 0.15)  # circular: roll about X at the end
+    yaw_rate_max_rad_s: float = 0.5  # peak of the random residual yaw sequence (bridge limit 1.0)
+    yaw_free_fraction: float = 0.2  # share of episodes with no residual yaw at all
+    yaw_band_hz: tuple[float, float] = (0.2, 1.5)  # frequencies of the smooth yaw sequence
+    yaw_valid_for_ms: float = 100.0  # validity of each perturbation command, as a controller's
+    settle_s: float = 0.25  # at rest before the push starts (no-contact reference frames)
+    tail_s: float = 0.25  # after the push is done
+
+    def __post_init__(self) -> None:
+        if not 1.0 <= self.frame_rate_hz <= 1000.0:
+            raise ValueError(f"frame_rate_hz must be in [1, 1000], got {self.frame_rate_hz}")
+        if not 1e-4 <= self.timestep_s <= 0.01:
+            raise ValueError(f"timestep_s must be in [1e-4, 0.01], got {self.timestep_s}")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ValueError(f"jpeg_quality must be in 1..100, got {self.jpeg_quality}")
+        for name in ("cluster_fraction", "circular_fraction", "yaw_free_fraction"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        for name in ("push_distance_m_range", "push_duration_s_range", "circular_rise_m_range",
+                     "circular_roll_rad_range", "yaw_band_hz"):
+            lo, hi = getattr(self, name)
+            if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo <= hi):
+                raise ValueError(f"{name} must be (min, max) with 0 <= min <= max, got {(lo, hi)}")
+        if not 0.0 <= self.yaw_rate_max_rad_s <= 1.0:
+            raise ValueError(f"yaw_rate_max_rad_s must be in [0, 1] (the bridge's yaw limit), "
+                             f"got {self.yaw_rate_max_rad_s}")
+        if self.settle_s < 0 or self.tail_s < 0:
+            raise ValueError("settle_s and tail_s must be >= 0")
+
+
+@dataclass(frozen=True)
+class EpisodePlan:
+    """Everything drawn for one episode."""
+
+    index: int
+    scene: str
+    zone: int
+    direction: int
+    scene_seed: int
+    push: PushSpec
+    yaw_amplitude_rad_s: float
+    yaw_freqs_hz: tuple[float, ...]
+    yaw_phases_rad: tuple[float, ...]
+    yaw_weights: tuple[float, ...]
+
+    def yaw_rate(self, t_s: float, duration_s: float) -> float:
+        """Smooth random residual yaw rate at push time t_s; zero at both ends of the push."""
+        if self.yaw_amplitude_rad_s == 0.0 or not 0.0 < t_s < duration_s:
+            return 0.0
+        x = sum(w * math.sin(2 * math.pi * f * t_s + p)
+                for f, p, w in zip(self.yaw_freqs_hz, self.yaw_phases_rad, self.yaw_weights, strict=True))
+        envelope = math.sin(math.pi * t_s / duration_s) ** 2  # smooth start and end
+        return self.yaw_amplitude_rad_s * envelope * x
+
+    def meta(self) -> dict[str, Any]:
+        return {"scene": self.scene, "zone": self.zone, "direction": self.direction,
+                "scene_seed": self.scene_seed, "trajectory": self.push.trajectory,
+                "push": {"trajectory": self.push.trajectory, "distance_m": self.push.distance_m,
+                         "duration_s": self.push.duration_s, "direction": self.push.direction,
+                         "rise_m": self.push.rise_m, "roll_rad": self.push.roll_rad},
+                "yaw_perturbation": {"amplitude_rad_s": self.yaw_amplitude_rad_s,
+                                     "freqs_hz": list(self.yaw_freqs_hz),
+                                     "phases_rad": list(self.yaw_phases_rad),
+                                     "weights": list(self.yaw_weights)}}
+
+
+def plan_episode(cfg: SimRecordConfig, seed: int, index: int) -> EpisodePlan:
+    """The draw for episode ``index`` of a recording with ``seed`` (independent of the others)."""
+    rng = np.random.default_rng([seed, index, 0x7E])
+
+    def u(r: tuple[float, float]) -> float:
+        return float(rng.uniform(r[0], r[1]))
+
+    scene = "cluster" if rng.random() < cfg.cluster_fraction else "single"
+    zone = int(rng.integers(1, 4))
+    direction = 1 if rng.random() < 0.5 else -1
+    circular = rng.random() < cfg.circular_fraction
+    dist, dur = u(cfg.push_distance_m_range), u(cfg.push_duration_s_range)
+    if circular:
+        push = PushSpec("circular", dist, dur, direction, rise_m=u(cfg.circular_rise_m_range),
+                        roll_rad=u(cfg.circular_roll_rad_range) * (1 if rng.random() < 0.5 else -1))
+    else:
+        push = PushSpec("linear", dist, dur, direction)
+    free = rng.random() < cfg.yaw_free_fraction
+    n = 3
+    freqs = tuple(u(cfg.yaw_band_hz) for _ in range(n))
+    phases = tuple(u((0.0, 2 * math.pi)) for _ in range(n))
+    weights = rng.uniform(-1.0, 1.0, n)
+    weights = weights / max(float(np.abs(weights).sum()), 1e-9)  # |sum| <= 1: amplitude is the peak
+    amp = 0.0 if free else u((0.2 * cfg.yaw_rate_max_rad_s, cfg.yaw_rate_max_rad_s))
+    return EpisodePlan(index=index, scene=scene, zone=zone, direction=direction,
+                       scene_seed=int(rng.integers(0, 2**31 - 1)), push=push, yaw_amplitude_rad_s=amp,
+                       yaw_freqs_hz=freqs, yaw_phases_rad=phases,
+                       yaw_weights=tuple(float(w) for w in weights))
+
+
+@dataclass
+class EpisodeStats:
+    frames: int = 0
+    states: int = 0
+    contact_frames: int = 0
+    drops: int = 0  # in-process: frames are never dropped, kept for the same progress line
+
+
+def record_sim_episode(folder: Path, plan: EpisodePlan, cfg: SimRecordConfig, seed: int,
+                       stop: threading.Event | None = None,
+                       on_frame: Callable[[EpisodeStats], None] | None = None) -> dict[str, Any]:
+    """Run one planned episode in a fresh SimWorld and write it to ``folder``."""
+    from workstation.bridge.limits import Limits
+    from workstation.bridge.motion import MotionGenerator
+    from workstation.bridge.watchdog import CommandWatchdog
+    from workstation.sim.scene import SceneConfig
+    from workstation.sim.world import SimWorld
+
+    scene = SceneConfig(scene=plan.scene, zone=plan.zone, direction=plan.direction, seed=plan.scene_seed)
+    world = SimWorld(scene, timestep_s=cfg.timestep_s)
+    world.reset()
+    limits = Limits()
+    watchdog = CommandWatchdog(cfg.robot_id, limits.yaw_rate_rad_s, limits.absurd_yaw_rate_rad_s)
+    motion = MotionGenerator(limits, watchdog, cfg.timestep_s)
+    epoch_ns = wall_ns()
+    meta = {"kind": "push", "backend": "sim", "seed": seed, "episode": plan.index,
+            "finger_id": cfg.finger_id, "robot_id": cfg.robot_id, "controller": "open-loop+yaw-perturbation",
+            "camera_mode": None, "software_version": software_version(), "sim_epoch_wall_ns": epoch_ns,
+            "record_config": asdict(cfg), "scene_config": asdict(scene), **plan.meta()}
+    stats = EpisodeStats()
+    push_id = 1
+    frame_period_ns = round(1e9 / cfg.frame_rate_hz)
+    step_ns = round(cfg.timestep_s * 1e9)
+    next_frame_ns = 0
+    cmd_seq = 0
+    settle_steps = round(cfg.settle_s / cfg.timestep_s)
+    tail_steps = round(cfg.tail_s / cfg.timestep_s)
+    max_steps = settle_steps + round(plan.push.duration_s * 1.5 / cfg.timestep_s) + tail_steps
+    done_at: int | None = None
+    with EpisodeWriter(folder, meta) as writer:
+        for k in range(max_steps + 1):
+            if stop is not None and stop.is_set():
+                writer.finish("interrupted", stats=asdict(stats))
+                break
+            sim_ns = k * step_ns
+            if k == settle_steps:
+                motion.start_push(plan.push, push_id)
+            pos, quat = world.finger_pose()
+            truth = world.truth()
+            if sim_ns >= next_frame_ns:
+                next_frame_ns += frame_period_ns
+                image = world.render()
+                data = encode_jpeg(image, cfg.jpeg_quality)
+                stamp = epoch_ns + sim_ns
+                frame = TactileFrame(finger_id=cfg.finger_id, seq=stats.frames, capture_mono_ns=sim_ns,
+                                     capture_wall_ns=stamp, publish_wall_ns=stamp, encoding="jpeg",
+                                     width=int(image.shape[1]), height=int(image.shape[0]), data=data)
+                writer.frame(frame.encode(), stamp)
+                s = truth.s if truth.in_contact else None
+                writer.truth({"seq": stats.frames, "sim_time_ns": sim_ns, "stamp_wall_ns": stamp,
+                              "in_contact": bool(truth.in_contact),
+                              "contact_s": None if s is None else float(min(max(s, 0.0), 1.0)),
+                              "normal_force_n": float(max(truth.normal_force_n, 0.0)),
+                              "contact_lost": bool(truth.lost), "push_id": push_id})
+                stats.frames += 1
+                stats.contact_frames += int(truth.in_contact)
+                # One residual-yaw command per frame, as a controller sends them, pivoting
+                # about the current contact point (the middle of the finger without one).
+                if motion.phase == "pushing":
+                    rate = plan.yaw_rate(motion.push_t_s, plan.push.duration_s)
+                    pivot = float(min(max(truth.s, 0.0), 1.0)) if truth.in_contact else 0.5
+                    watchdog.submit(YawCommand(robot_id=cfg.robot_id, seq=cmd_seq, stamp_wall_ns=stamp,
+                                               yaw_rate_rad_s=rate, pivot=pivot,
+                                               valid_for_ms=cfg.yaw_valid_for_ms, frame_seq=stats.frames - 1,
+                                               frame_capture_wall_ns=stamp), stamp)
+                    cmd_seq += 1
+                if on_frame:
+                    on_frame(stats)
+            out = motion.step(np.asarray(quat, float), epoch_ns + sim_ns)
+            state = RobotState(robot_id=cfg.robot_id, seq=k, stamp_wall_ns=epoch_ns + sim_ns,
+                               stamp_mono_ns=sim_ns, position_m=tuple(float(v) for v in pos),
+                               orientation_xyzw=tuple(float(v) for v in quat),
+                               euler_zyx_rad=tuple(float(v) for v in quat_to_euler_zyx(quat)),
+                               linear_velocity_m_s=tuple(float(v) for v in out.linear_m_s),
+                               angular_velocity_rad_s=tuple(float(v) for v in out.angular_rad_s),
+                               push_id=push_id if k >= settle_steps else 0,
+                               push_phase=out.phase, push_t_s=float(out.push_t_s),
+                               push=plan.push if k >= settle_steps else None,
+                               yaw_rate_rad_s=float(out.yaw_rate_rad_s))
+            writer.state(state.encode(), epoch_ns + sim_ns)
+            stats.states += 1
+            world.step(out.linear_m_s, out.angular_rad_s)
+            if out.phase == "done" and done_at is None:
+                done_at = k
+            if done_at is not None and k - done_at >= tail_steps:
+                break
+        else:
+            pass
+        writer.meta["stats"] = asdict(stats)
+    return writer.meta

@@ -1,0 +1,1 @@
+"""``tfm-workstation demo``: the whole system on the simulated world, as separate processes."""

@@ -1,0 +1,97 @@
+"""A whole closed-loop comparison: plan the trials from the seed, run them, record them."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from workstation.control.config import ContactConfig, ControllerConfig
+from workstation.experiment.config import ExperimentConfig
+from workstation.experiment.results import TrialResult, TrialSpec
+from workstation.experiment.runner import Models, run_trial
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Selection:
+    """What ``experiment`` was asked to run."""
+
+    controllers: tuple[str, ...]
+    trajectories: tuple[str, ...]
+    scenes: tuple[str, ...]
+    zones: tuple[int, ...]
+    repeats: int
+
+
+FULL = Selection(("open-loop", "pd", "dfpc", "dfpc-oracle"), ("linear", "circular"), ("single", "cluster"),
+                 (1, 2, 3), 5)
+# Under five minutes on a 2-core CPU, and still Table 6.1's single-stem linear push for the
+# three controllers in the three zones (two repeats, so the table has a spread).
+QUICK = Selection(("open-loop", "pd", "dfpc"), ("linear",), ("single",), (1, 2, 3), 2)
+
+
+class RerunTrials:
+    """Every trial into one Rerun recording: ``trials/<traj>/<scene>/z<zone>/r<repeat>/<controller>/*``
+    on the ``push_time`` timeline (seconds since the push began)."""
+
+    def __init__(self, path: Path, application_id: str = "tfm-experiment") -> None:
+        import rerun as rr
+
+        self._rr = rr
+        self.path = path
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.rec = rr.RecordingStream(application_id)
+        self.rec.save(str(path))
+
+    def log_trial(self, r: TrialResult) -> None:
+        rr = self._rr
+        s = r.spec
+        base = f"trials/{s.trajectory}/{s.scene}/z{s.zone}/r{s.repeat}/{s.controller}"
+        if not r.t_s:
+            return
+        times = rr.TimeColumn("push_time", duration=np.asarray(r.t_s, float))
+
+        def col(values: Sequence[float | None]) -> Any:
+            return rr.Scalars.columns(scalars=np.array([np.nan if v is None else v for v in values], float))
+
+        self.rec.send_columns(f"{base}/s_true", indexes=[times], columns=col(r.s_true))
+        self.rec.send_columns(f"{base}/s_est", indexes=[times], columns=col(r.s_est))
+        self.rec.send_columns(f"{base}/action_rad_s", indexes=[times], columns=col(r.action_rad_s))
+        m = r.metrics
+        self.rec.log(f"{base}/metrics", rr.TextDocument(
+            f"max_disp {m.max_disp:.4f}  slips {m.slips}  disp_integral {m.disp_integral:.4f}  "
+            f"action_integral {m.action_integral:.4f}  lost_contact {m.lost_contact}  "
+            f"latency {r.latency_ms:.2f} ms  scene seed {s.scene_seed} direction {s.direction:+d}"),
+            static=True)
+
+    def log_tables(self, markdown: str) -> None:
+        self.rec.log("tables", self._rr.TextDocument(markdown, media_type="text/markdown"), static=True)
+
+    def close(self) -> None:
+        self.rec.flush()
+        self.rec.disconnect()
+
+
+def run_trials(specs: Sequence[TrialSpec], cfg: ExperimentConfig, models: Models | None,
+               controller_config: ControllerConfig | None = None,
+               contact_config: ContactConfig | None = None, progress: bool = True,
+               recording: RerunTrials | None = None) -> list[TrialResult]:
+    """Every trial in order, with a progress bar; results in the same order as ``specs``."""
+    from tqdm import tqdm
+
+    results = []
+    bar = tqdm(specs, desc="trials", unit="trial", disable=not progress, dynamic_ncols=True)
+    for spec in bar:
+        bar.set_postfix_str(spec.label())
+        r = run_trial(spec, cfg, models, controller_config, contact_config)
+        results.append(r)
+        if recording is not None:
+            recording.log_trial(r)
+    bar.close()
+    return results

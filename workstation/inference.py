@@ -1,0 +1,555 @@
+"""Inference at sensor rate: the TFM rollout and the CLM, eager (reference) or exported (fast).
+
+One control step = the TFM rollout over the context and the horizon, the CLM on the
+h predicted frames, and the CLM on the current frame (the newest context frame):
+
+    pred, s_pred, s_now = predictor.step(frames (c,3,64,64), poses (c+h,6) scaled, reference (3,64,64))
+
+Backends:
+
+- ``eager``: the PyTorch modules as they are; the reference every other path is tested against.
+- ``openvino``: the models exported with ``torch.onnx.export(..., dynamo=True)`` to ONNX and
+  compiled by OpenVINO for the CPU at its default precision, which is bf16 on a CPU with
+  AMX (fp32 elsewhere; ``precision="f32"`` forces fp32). Fastest here: see docs/models.md.
+- ``onnxruntime``: the same ONNX files on onnxruntime's CPU provider, fp32.
+- ``auto``: openvino if it imports, else onnxruntime, else eager.
+
+The exported graphs compute the same function as ``TFM.forward`` but are arranged for
+speed, without changing what is computed:
+
+- the rollout is one static-shape graph (batch 1, the c + h - 1 = 14 iterations unrolled;
+  a window of c + h frames needs no 15th iteration), fused with the CLM on the predictions
+  and on the current frame, so one control step is one call;
+- the encoder outputs of the context frames are cached across control steps, keyed by the
+  frames' contents: the c - 1 older context frames are the same images the previous step
+  encoded, so a step encodes only the newest frame (cache misses, e.g. the first step or a
+  skipped frame, are encoded by a separate encoder graph, giving the same values).
+
+Exported files are cached under ``$TFM_CACHE_DIR`` (default ``~/.cache/tactile-pushing``),
+keyed by the weights' digest and this module's export format, never in the repository.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import logging
+import os
+import time
+import warnings
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from torch import Tensor, nn
+
+from workstation.models.folder import ModelBundle
+from workstation.models.tfm import TFM
+
+log = logging.getLogger(__name__)
+
+BACKENDS = ("auto", "eager", "openvino", "onnxruntime")
+PRECISIONS = ("default", "f32", "bf16")
+EXPORT_FORMAT = 2  # bump when the exported graphs change, so stale caches are not reused
+
+F32 = npt.NDArray[np.float32]
+
+
+class InferenceError(RuntimeError):
+    """A backend cannot be used (not installed, export failed) or inputs are malformed."""
+
+
+@dataclass(frozen=True)
+class StepResult:
+    pred: F32  # (h, 3, H, W) predicted frames c .. c+h-1, in [0, 1]
+    s_pred: F32  # (h,) CLM stem location on each predicted frame, in [0, 1]
+    s_now: float  # CLM stem location on the current (newest context) frame
+
+
+class Predictor(Protocol):
+    backend: str  # "eager" | "openvino" | "onnxruntime"
+    precision: str  # what the arithmetic actually ran in: "f32" | "bf16"
+    threads: int  # CPU threads the backend was given
+
+    def predict(self, frames: F32, poses: F32) -> F32: ...
+    def locate(self, frames: F32, reference: F32) -> F32: ...
+    def step(self, frames: F32, poses: F32, reference: F32) -> StepResult: ...
+
+
+def default_threads() -> int:
+    """All cores this process may use: the predictor owns the CPU while it runs."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def default_cache_dir() -> Path:
+    env = os.environ.get("TFM_CACHE_DIR")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "tactile-pushing"
+
+
+def _check_inputs(bundle: ModelBundle, frames: Any, poses: Any | None) -> tuple[F32, F32 | None]:
+    cfg = bundle.tfm_config
+    img = (cfg.image_channels, cfg.image_size, cfg.image_size)
+    f = np.ascontiguousarray(frames, dtype=np.float32)
+    if f.shape != (cfg.context, *img):
+        raise InferenceError(f"frames must be {(cfg.context, *img)}, got {f.shape}")
+    if poses is None:
+        return f, None
+    p = np.ascontiguousarray(poses, dtype=np.float32)
+    if p.shape != (cfg.window, cfg.pose_dim):
+        raise InferenceError(f"poses must be {(cfg.window, cfg.pose_dim)}, got {p.shape}")
+    if not (np.isfinite(f).all() and np.isfinite(p).all()):
+        raise InferenceError("frames or poses contain NaN or infinite values")
+    return f, p
+
+
+def _check_images(bundle: ModelBundle, images: Any, name: str, batched: bool) -> F32:
+    cfg = bundle.clm_config
+    img = (cfg.image_channels, cfg.image_size, cfg.image_size)
+    a = np.ascontiguousarray(images, dtype=np.float32)
+    if (batched and (a.ndim != 4 or a.shape[1:] != img)) or (not batched and a.shape != img):
+        raise InferenceError(f"{name} must be {('N', *img) if batched else img}, got {a.shape}")
+    return a
+
+
+# --- eager reference ----------------------------------------------------------------------
+
+
+class EagerPredictor:
+    """The PyTorch modules in fp32: slow, and the definition of right."""
+
+    backend = "eager"
+    precision = "f32"
+
+    def __init__(self, bundle: ModelBundle, threads: int | None = None) -> None:
+        self.bundle = bundle
+        self.threads = threads or default_threads()
+        torch.set_num_threads(self.threads)
+        self._tfm = bundle.tfm.eval()
+        self._clm = bundle.clm.eval()
+
+    def predict(self, frames: F32, poses: F32) -> F32:
+        f, p = _check_inputs(self.bundle, frames, poses)
+        assert p is not None
+        with torch.inference_mode():
+            out = self._tfm(torch.from_numpy(f)[None], torch.from_numpy(p)[None])  # (1, h, 3, H, W)
+        return out[0].numpy()
+
+    def locate(self, frames: F32, reference: F32) -> F32:
+        fr = _check_images(self.bundle, frames, "frames", batched=True)
+        ref = _check_images(self.bundle, reference, "reference", batched=False)
+        with torch.inference_mode():
+            return self._clm(torch.from_numpy(fr - ref[None])).numpy()
+
+    def step(self, frames: F32, poses: F32, reference: F32) -> StepResult:
+        pred = self.predict(frames, poses)
+        s = self.locate(np.concatenate([frames[-1:], pred]), reference)
+        return StepResult(pred=pred, s_pred=s[1:], s_now=float(s[0]))
+
+
+# --- graphs for export --------------------------------------------------------------------
+
+
+class _EncoderGraph(nn.Module):
+    """One frame in [0, 1] -> its TFM encoding; fills the context cache on a miss."""
+
+    def __init__(self, tfm: TFM) -> None:
+        super().__init__()
+        self.tfm = tfm
+
+    def forward(self, frame: Tensor) -> Tensor:
+        return self.tfm.encode(frame * 2.0 - 1.0)  # (1, 3, H, W) -> (1, 128, S, S)
+
+
+def _rollout(tfm: TFM, enc_old: Tensor, x_last01: Tensor, poses: Tensor) -> tuple[Tensor, Tensor]:
+    """TFM.forward for batch 1 with the older context frames given as encodings.
+
+    enc_old (c-1, 128, S, S), x_last01 (1, 3, H, W) in [0, 1], poses (c+h, 6)
+    -> encoding of x_last (1, 128, S, S), predictions (h, 3, H, W) in [0, 1].
+    """
+    cfg = tfm.config
+    c, h = cfg.context, cfg.horizon
+    x_last = x_last01 * 2.0 - 1.0  # (1, 3, H, W) in [-1, 1]
+    z_last = tfm.encode(x_last)  # (1, 128, S, S)
+    state = None
+    for t in range(c - 1):
+        _, state = tfm.recur(enc_old[t:t + 1], poses[t:t + 1], poses[t + 1:t + 2], state)
+    h2, state = tfm.recur(z_last, poses[c - 1:c], poses[c:c + 1], state)
+    prev = tfm.decode(h2, x_last)  # (1, 3, H, W) in [-1, 1]
+    outputs = [prev]
+    for t in range(c, c + h - 1):
+        h2, state = tfm.recur(tfm.encode(prev), poses[t:t + 1], poses[t + 1:t + 2], state)
+        prev = tfm.decode(h2, prev)
+        outputs.append(prev)
+    pred = (torch.cat(outputs, dim=0) + 1.0) * 0.5  # (h, 3, H, W) in [0, 1]
+    return z_last, pred
+
+
+class _RolloutGraph(nn.Module):
+    def __init__(self, tfm: TFM) -> None:
+        super().__init__()
+        self.tfm = tfm
+
+    def forward(self, enc_old: Tensor, x_last: Tensor, poses: Tensor) -> tuple[Tensor, Tensor]:
+        return _rollout(self.tfm, enc_old, x_last, poses)
+
+
+class _StepGraph(nn.Module):
+    """Rollout + CLM on (current frame, h predictions): one control step in one call."""
+
+    def __init__(self, tfm: TFM, clm: nn.Module) -> None:
+        super().__init__()
+        self.tfm, self.clm = tfm, clm
+
+    def forward(self, enc_old: Tensor, x_last: Tensor, poses: Tensor,
+                reference: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        z_last, pred = _rollout(self.tfm, enc_old, x_last, poses)
+        diff = torch.cat([x_last, pred], dim=0) - reference  # (1+h, 3, H, W)
+        return z_last, pred, self.clm(diff)  # s (1+h,): s_now, then s_pred
+
+
+class _StreamGraph(nn.Module):
+    """One new frame on top of a carried ConvLSTM state, then the rollout and the CLM.
+
+    The carried state is the one after the new frame's own iteration, so the next
+    control step continues from it. This is the ``carry_state`` option: it changes the
+    method (the context becomes every frame since the last reset instead of the last c).
+    """
+
+    def __init__(self, tfm: TFM, clm: nn.Module) -> None:
+        super().__init__()
+        self.tfm, self.clm = tfm, clm
+
+    def forward(self, x_new01: Tensor, poses: Tensor, h1: Tensor, c1: Tensor, h2: Tensor, c2: Tensor,
+                reference: Tensor) -> tuple[Tensor, ...]:
+        # x_new01 (1, 3, H, W) in [0, 1]; poses (h+1, 6): the new frame's pose, then the h planned.
+        tfm = self.tfm
+        h = tfm.config.horizon
+        x = x_new01 * 2.0 - 1.0
+        out2, state = tfm.recur(tfm.encode(x), poses[0:1], poses[1:2], ((h1, c1), (h2, c2)))
+        carried = state
+        prev = tfm.decode(out2, x)
+        outputs = [prev]
+        for t in range(1, h):
+            out2, state = tfm.recur(tfm.encode(prev), poses[t:t + 1], poses[t + 1:t + 2], state)
+            prev = tfm.decode(out2, prev)
+            outputs.append(prev)
+        pred = (torch.cat(outputs, dim=0) + 1.0) * 0.5  # (h, 3, H, W)
+        s = self.clm(torch.cat([x_new01, pred], dim=0) - reference)  # (1+h,)
+        (n_h1, n_c1), (n_h2, n_c2) = carried
+        return n_h1, n_c1, n_h2, n_c2, pred, s
+
+
+class _CLMGraph(nn.Module):
+    def __init__(self, clm: nn.Module) -> None:
+        super().__init__()
+        self.clm = clm
+
+    def forward(self, frames: Tensor, reference: Tensor) -> Tensor:
+        return self.clm(frames - reference)  # (N, 3, H, W) -> (N,)
+
+
+def _export(module: nn.Module, args: tuple[Tensor, ...], names: Sequence[str], outputs: Sequence[str],
+            path: Path, dynamic_shapes: dict[str, Any] | None = None) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+        warnings.simplefilter("ignore")
+        logging.getLogger("torch").setLevel(logging.ERROR)
+        try:
+            torch.onnx.export(module.eval(), args, str(tmp), dynamo=True, external_data=False,
+                              input_names=list(names), output_names=list(outputs), verbose=False,
+                              dynamic_shapes=dynamic_shapes)
+        except Exception as exc:
+            tmp.unlink(missing_ok=True)
+            raise InferenceError(f"ONNX export of {path.name} failed: {exc}") from exc
+    os.replace(tmp, path)
+
+
+GRAPHS = ("encoder", "rollout", "step", "clm", "stream")
+# What each graph takes and gives (the ONNX input and output names, in order):
+#   encoder: frame (1, 3, H, W)                               -> enc (1, 128, S, S)
+#   rollout: enc_old (c-1, 128, S, S), x_last, poses (c+h, 6) -> z_last, pred (h, 3, H, W)
+#   step:    the same + reference (3, H, W)                   -> z_last, pred, s (1+h,)
+#   clm:     frames (N, 3, H, W), reference; N dynamic        -> s (N,)
+#   stream:  x_new, poses (h+1, 6), h1, c1, h2, c2, reference -> h1, c1, h2, c2 (carried), pred, s
+
+
+def export_dir(bundle: ModelBundle, cache_dir: Path | None = None) -> Path:
+    """Where this bundle's exported graphs live: keyed by the weights and this module's format."""
+    if not bundle.digest:
+        raise InferenceError("bundle has no digest: load it with load_model_folder or bundle_from_modules")
+    key = f"{bundle.digest[:20]}-x{EXPORT_FORMAT}-torch{torch.__version__.split('+')[0]}"
+    return (cache_dir or default_cache_dir()) / "onnx" / key
+
+
+def export_graph(bundle: ModelBundle, name: str, cache_dir: Path | None = None) -> Path:
+    """Export one graph of this bundle to ONNX, or find it in the cache; returns the file."""
+    if name not in GRAPHS:
+        raise InferenceError(f"unknown graph {name!r}; one of {GRAPHS}")
+    folder = export_dir(bundle, cache_dir)
+    path = folder / f"{name}.onnx"
+    if path.is_file():
+        return path
+    folder.mkdir(parents=True, exist_ok=True)
+    cfg = bundle.tfm_config
+    c, h = cfg.context, cfg.horizon
+    lat, e2 = cfg.latent_size, cfg.enc_channels[1]
+    img = (cfg.image_channels, cfg.image_size, cfg.image_size)
+    enc_old = torch.zeros(c - 1, e2, lat, lat)
+    x_last, ref = torch.rand(1, *img), torch.rand(*img)
+    poses = torch.zeros(c + h, cfg.pose_dim)
+    module: nn.Module
+    args: tuple[Tensor, ...]
+    dynamic: dict[str, Any] | None = None
+    if name == "encoder":
+        module, args, ins, outs = _EncoderGraph(bundle.tfm), (x_last,), ["frame"], ["enc"]
+    elif name == "rollout":
+        module, args = _RolloutGraph(bundle.tfm), (enc_old, x_last, poses)
+        ins, outs = ["enc_old", "x_last", "poses"], ["z_last", "pred"]
+    elif name == "step":
+        module, args = _StepGraph(bundle.tfm, bundle.clm), (enc_old, x_last, poses, ref)
+        ins, outs = ["enc_old", "x_last", "poses", "reference"], ["z_last", "pred", "s"]
+    elif name == "clm":
+        module, args = _CLMGraph(bundle.clm), (torch.rand(h + 1, *img), ref)
+        ins, outs = ["frames", "reference"], ["s"]
+        dynamic = {"frames": {0: torch.export.Dim("n", min=1, max=4096)}, "reference": None}
+    else:
+        z1 = torch.zeros(1, e2, lat, lat)
+        z2 = torch.zeros(1, e2 + cfg.action_channels, lat, lat)
+        module = _StreamGraph(bundle.tfm, bundle.clm)
+        args = (x_last, torch.zeros(h + 1, cfg.pose_dim), z1, z1, z2, z2, ref)
+        ins = ["x_new", "poses", "h1", "c1", "h2", "c2", "reference"]
+        outs = ["h1_out", "c1_out", "h2_out", "c2_out", "pred", "s"]
+    t0 = time.perf_counter()
+    _export(module, args, ins, outs, path, dynamic)
+    log.info("exported %s in %.1f s", path, time.perf_counter() - t0)
+    return path
+
+
+def export_onnx(bundle: ModelBundle, cache_dir: Path | None = None,
+                graphs: Sequence[str] = GRAPHS) -> dict[str, Path]:
+    """Export (or find in the cache) the named graphs; a predictor does this lazily, on first use."""
+    return {name: export_graph(bundle, name, cache_dir) for name in graphs}
+
+
+# --- exported fast path -------------------------------------------------------------------
+
+
+class _Engine(Protocol):
+    precision: str
+
+    def run(self, inputs: Sequence[F32]) -> list[F32]: ...
+
+
+class _OpenVINOEngine:
+    def __init__(self, path: Path, threads: int, precision: str, cache_dir: Path) -> None:
+        import openvino as ov
+
+        core = ov.Core()
+        core.set_property({"CACHE_DIR": str(cache_dir / "openvino")})
+        config: dict[str, Any] = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": threads}
+        if precision != "default":
+            config["INFERENCE_PRECISION_HINT"] = precision
+        self._compiled = core.compile_model(str(path), "CPU", config)
+        self._request = self._compiled.create_infer_request()
+        got = str(self._compiled.get_property("INFERENCE_PRECISION_HINT")).lower()
+        self.precision = "bf16" if "bf16" in got or "bfloat16" in got else (
+            "f16" if "f16" in got or "float16" in got else "f32")
+
+    def run(self, inputs: Sequence[F32]) -> list[F32]:
+        result = self._request.infer(list(inputs))
+        return [np.asarray(result[out]) for out in self._compiled.outputs]
+
+
+def _openvino_precision(requested: str) -> str:
+    """What OpenVINO's CPU plugin will compute in: the request, or its own default for this CPU."""
+    if requested != "default":
+        return requested
+    import openvino as ov
+
+    got = str(ov.Core().get_property("CPU", "INFERENCE_PRECISION_HINT")).lower()
+    return "bf16" if "bf16" in got or "bfloat16" in got else ("f16" if "f16" in got else "f32")
+
+
+class _ORTEngine:
+    precision = "f32"
+
+    def __init__(self, path: Path, threads: int) -> None:
+        import onnxruntime as ort
+
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = threads
+        so.inter_op_num_threads = 1
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        self._session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        self._names = [i.name for i in self._session.get_inputs()]
+
+    def run(self, inputs: Sequence[F32]) -> list[F32]:
+        return [np.asarray(o) for o in self._session.run(None, dict(zip(self._names, inputs, strict=True)))]
+
+
+class _EncodingCache:
+    """Encodings of recently seen frames, found by comparing contents (frames arrive as new arrays)."""
+
+    def __init__(self, size: int) -> None:
+        self._items: deque[tuple[F32, F32]] = deque(maxlen=size)
+        self.hits = 0
+        self.misses = 0
+
+    def get(self, frame: F32) -> F32 | None:
+        for stored, enc in reversed(self._items):
+            if np.array_equal(stored, frame):
+                self.hits += 1
+                return enc
+        self.misses += 1
+        return None
+
+    def put(self, frame: F32, enc: F32) -> None:
+        self._items.append((frame.copy(), enc))
+
+
+class ExportedPredictor:
+    """ONNX graphs on OpenVINO or onnxruntime; same results as :class:`EagerPredictor` within tolerance."""
+
+    def __init__(self, bundle: ModelBundle, backend: str = "openvino", precision: str = "default",
+                 threads: int | None = None, cache_dir: Path | None = None,
+                 carry_state: bool = False) -> None:
+        if backend not in ("openvino", "onnxruntime"):
+            raise InferenceError(f"exported backend must be openvino or onnxruntime, got {backend!r}")
+        if precision not in PRECISIONS:
+            raise InferenceError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+        if backend == "onnxruntime" and precision == "bf16":
+            raise InferenceError("onnxruntime's CPU provider runs these graphs in f32 only")
+        self.bundle = bundle
+        self.backend = backend
+        self.threads = threads or default_threads()
+        self.cache_dir = cache_dir or default_cache_dir()
+        self._precision_request = precision
+        module = "openvino" if backend == "openvino" else "onnxruntime"
+        try:
+            __import__(module)
+        except ImportError as exc:
+            raise InferenceError(f"backend {backend}: the {module} package is not installed") from exc
+        self.precision = _openvino_precision(precision) if backend == "openvino" else "f32"
+        self._engines: dict[str, _Engine] = {}
+        cfg = bundle.tfm_config
+        self._c, self._h = cfg.context, cfg.horizon
+        self.cache = _EncodingCache(size=cfg.context + 2)
+        # carry_state: see _StreamGraph. Off by default because it changes the method.
+        self.carry_state = carry_state
+        self._carried: list[F32] | None = None
+        self._carried_frame: F32 | None = None
+        self.resets = 0  # carry_state: steps that had to start from a zero state (no continuity)
+
+    def _engine(self, name: str) -> _Engine:
+        """The compiled graph ``name``, exported and compiled on first use (seconds, then cached)."""
+        engine = self._engines.get(name)
+        if engine is None:
+            path = export_graph(self.bundle, name, self.cache_dir)
+            if self.backend == "openvino":
+                engine = _OpenVINOEngine(path, self.threads, self._precision_request, path.parent)
+            else:
+                engine = _ORTEngine(path, self.threads)
+            self._engines[name] = engine
+        return engine
+
+    def warm_up(self, graphs: Sequence[str] | None = None) -> None:
+        """Export and compile now rather than in the first control step."""
+        for name in graphs or (("encoder", "stream", "clm", "rollout") if self.carry_state
+                               else ("encoder", "step", "clm", "rollout")):
+            self._engine(name)
+
+    def _encodings(self, frames: F32) -> F32:
+        encs = []
+        for frame in frames[:-1]:
+            enc = self.cache.get(frame)
+            if enc is None:
+                enc = self._engine("encoder").run([frame[None]])[0]
+                self.cache.put(frame, enc)
+            encs.append(enc)
+        return np.concatenate(encs, axis=0)  # (c-1, 128, S, S)
+
+    def predict(self, frames: F32, poses: F32) -> F32:
+        f, p = _check_inputs(self.bundle, frames, poses)
+        assert p is not None
+        z_last, pred = self._engine("rollout").run([self._encodings(f), f[-1:], p])
+        self.cache.put(f[-1], z_last)
+        return pred
+
+    def locate(self, frames: F32, reference: F32) -> F32:
+        fr = _check_images(self.bundle, frames, "frames", batched=True)
+        ref = _check_images(self.bundle, reference, "reference", batched=False)
+        clm = self._engine("clm")
+        chunks = [clm.run([fr[i:i + 1024], ref])[0] for i in range(0, fr.shape[0], 1024)]
+        return np.concatenate(chunks) if chunks else np.empty(0, np.float32)
+
+    def step(self, frames: F32, poses: F32, reference: F32) -> StepResult:
+        f, p = _check_inputs(self.bundle, frames, poses)
+        assert p is not None
+        ref = _check_images(self.bundle, reference, "reference", batched=False)
+        if self.carry_state:
+            return self._stream_step(f, p, ref)
+        z_last, pred, s = self._engine("step").run([self._encodings(f), f[-1:], p, ref])
+        self.cache.put(f[-1], z_last)
+        return StepResult(pred=pred, s_pred=s[1:], s_now=float(s[0]))
+
+
+    def _stream_step(self, f: F32, p: F32, ref: F32) -> StepResult:
+        stream = self._engine("stream")
+        c, h = self._c, self._h
+        last = self._carried_frame
+        if self._carried is None or last is None or not np.array_equal(f[-2], last):
+            # No continuity with the last step (first step, skipped frame, new push): run the
+            # window from a zero state, exactly as the reference does, and carry on from there.
+            self.resets += 1
+            cfg = self.bundle.tfm_config
+            lat, e2 = cfg.latent_size, cfg.enc_channels[1]
+            z1 = np.zeros((1, e2, lat, lat), np.float32)
+            z2 = np.zeros((1, e2 + cfg.action_channels, lat, lat), np.float32)
+            state = [z1, z1, z2, z2]
+            for t in range(c - 1):
+                state = stream.run([f[t:t + 1], p[t:t + h + 1], *state, ref])[:4]
+        else:
+            state = self._carried
+        *new_state, pred, s = stream.run([f[-1:], p[c - 1:], *state, ref])
+        self._carried, self._carried_frame = new_state, f[-1].copy()
+        return StepResult(pred=pred, s_pred=s[1:], s_now=float(s[0]))
+
+
+def make_predictor(bundle: ModelBundle, backend: str = "auto", *, precision: str = "default",
+                   threads: int | None = None, cache_dir: Path | None = None,
+                   carry_state: bool = False) -> Predictor:
+    """The predictor for ``backend``; ``auto`` takes the fastest one that is installed.
+
+    ``carry_state`` (exported backends only, off by default) carries the ConvLSTM state
+    from one control step to the next so that a step runs h iterations instead of c + h - 1;
+    it changes what the model computes (see docs/models.md for how much).
+    """
+    if backend not in BACKENDS:
+        raise InferenceError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if precision not in PRECISIONS:
+        raise InferenceError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    if backend == "eager":
+        if precision == "bf16":
+            raise InferenceError("the eager reference runs in f32 only")
+        if carry_state:
+            raise InferenceError("carry_state is an option of the exported backends; eager is the reference")
+        return EagerPredictor(bundle, threads)
+    if backend != "auto":
+        return ExportedPredictor(bundle, backend, precision, threads, cache_dir, carry_state)
+    for candidate in ("openvino", "onnxruntime"):
+        try:
+            return ExportedPredictor(bundle, candidate, precision, threads, cache_dir, carry_state)
+        except InferenceError as exc:
+            log.warning("backend %s unavailable (%s), trying the next", candidate, exc)
+    return EagerPredictor(bundle, threads)

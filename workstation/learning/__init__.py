@@ -1,0 +1,1 @@
+"""Training, metrics and offline evaluation of the TFM and the CLM."""

@@ -1,0 +1,1 @@
+"""The live controller process: Zenoh subscriptions, an inference thread, commands and telemetry."""

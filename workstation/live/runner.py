@@ -1,0 +1,378 @@
+"""The live controller over Zenoh: receive, synchronise, infer off the receive thread, command.
+
+Threads:
+
+- Zenoh's callback threads receive frames and robot states and hand them to the
+  sync policy, which appends synchronised frames to a bounded queue: nothing
+  heavy runs there.
+- The inference thread takes everything queued, keeps only the newest frame
+  for control (the others feed the model's context and are counted as
+  skipped), runs :class:`workstation.control.loop.ControlLoop`, publishes the
+  :class:`YawCommand` first and then telemetry and Rerun.
+- A clock thread (``--clock wall``) probes the finger's clock queryable and keeps
+  the NTP-style offset estimate fresh; its error bound is logged.
+
+With ``--clock sim`` the controller's "now" is the newest RobotState stamp and a
+command's stamp is the frame's capture stamp plus the compute latency, so a
+lockstep bridge applies it at that sim time; every frame gets an answer.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from protocol import keys
+from protocol.clock import ClockSample, wall_ns
+from protocol.codec import DecodeError
+from protocol.images import frame_image
+from protocol.messages import (
+    ClockProbe,
+    ClockReply,
+    ControlTelemetry,
+    RobotState,
+    SimCameraFrame,
+    TactileFrame,
+    YawCommand,
+)
+from protocol.transport import MessagePublisher, Subscription, query
+from workstation.control.loop import ControlLoop, FrameInput, StepResult
+from workstation.sync import (
+    ApproximateFrameSync,
+    ClockMapper,
+    InterpolatingSync,
+    SyncConfig,
+    SyncedFrame,
+)
+from workstation.viz.rerun_log import RerunLogger
+
+log = logging.getLogger(__name__)
+
+CLOCKS = ("wall", "sim")
+ImageFn = Callable[[Any], Any]  # HxWx3 uint8 BGR -> (3, 64, 64) float32
+
+
+@dataclass
+class LiveStats:
+    frames: int = 0  # synchronised frames received
+    steps: int = 0  # frames the controller acted on (or answered)
+    skipped: int = 0  # frames dropped because inference fell behind
+    decode_errors: int = 0
+    commands: int = 0
+    lapsed: int = 0  # stale frames answered with an expired zero command
+    compute_ms: list[float] = field(default_factory=list)
+
+
+class LiveController:
+    """Runs a :class:`ControlLoop` on a finger's frames and a robot's states over Zenoh."""
+
+    def __init__(self, session: zenoh.Session, loop: ControlLoop, *, to_model_image: ImageFn,
+                 finger_id: str = keys.DEFAULT_FINGER_ID, robot_id: str = keys.DEFAULT_ROBOT_ID,
+                 sync_config: SyncConfig | None = None, clock: str = "wall",
+                 viz: RerunLogger | None = None, controller_name: str = "open-loop",
+                 frame_queue: int = 16) -> None:
+        if clock not in CLOCKS:
+            raise ValueError(f"clock must be one of {CLOCKS}, got {clock!r}")
+        self.session = session
+        self.loop = loop
+        self.finger_id = finger_id
+        self.robot_id = robot_id
+        self.clock_mode = clock
+        self.viz = viz
+        self.controller_name = controller_name
+        self.stats = LiveStats()
+        self._to_model_image = to_model_image
+        cfg = sync_config or SyncConfig()
+        self.sync_config = cfg
+        self.clock = ClockMapper(cfg.clock_window, identity=(clock == "sim"))
+        self.sync: InterpolatingSync[TactileFrame] | ApproximateFrameSync[TactileFrame]
+        if cfg.policy == "approximate":
+            self.sync = ApproximateFrameSync(cfg, self._on_synced, clock=self.clock)
+        else:
+            self.sync = InterpolatingSync(cfg, self._on_synced, clock=self.clock)
+        self._ready: deque[SyncedFrame[TactileFrame]] = deque(maxlen=frame_queue)
+        self._cond = threading.Condition()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._subs: list[Subscription] = []
+        self._cmd: MessagePublisher | None = None
+        self._telemetry: MessagePublisher | None = None
+        self._cmd_seq = 0
+        self._newest_state: RobotState | None = None
+        self._sim_truth: deque[SimCameraFrame] = deque(maxlen=8)
+        self._last_bound_ns: float | None = None
+        self._viz_queue: deque[tuple[Any, ...]] = deque(maxlen=8)
+        self._viz_cond = threading.Condition()
+        self.viz_dropped = 0  # steps not shown because Rerun logging fell behind
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    def start(self) -> None:
+        s = self.session
+        self._cmd = MessagePublisher(s, keys.robot_cmd(self.robot_id), control=True)
+        self._telemetry = MessagePublisher(s, keys.ctrl_telemetry(self.finger_id))
+        self._subs = [
+            Subscription(s, keys.robot_state(self.robot_id), self._on_state, expect=RobotState),
+            Subscription(s, keys.finger_frame(self.finger_id), self._on_frame, expect=TactileFrame),
+        ]
+        if self.viz is not None and self.viz.enabled:
+            self._subs.append(Subscription(s, keys.sim_camera(self.finger_id), self._sim_truth.append,
+                                           expect=SimCameraFrame))
+        self._threads = [threading.Thread(target=self._inference, name="inference", daemon=True)]
+        if self.viz is not None and self.viz.enabled:
+            self._threads.append(threading.Thread(target=self._viz_worker, name="rerun", daemon=True))
+        if self.clock_mode == "wall":
+            self._threads.append(threading.Thread(target=self._clock_probe, name="clock", daemon=True))
+        for t in self._threads:
+            t.start()
+
+    def stop(self) -> None:
+        """Stop the threads, command zero yaw, undeclare everything (idempotent)."""
+        self._stop.set()
+        with self._cond:
+            self._cond.notify_all()
+        with self._viz_cond:
+            self._viz_cond.notify_all()
+        for t in self._threads:
+            t.join(timeout=5.0)
+        self._threads = []
+        if self._cmd is not None:
+            self._publish_zero()
+        for sub in self._subs:
+            sub.close()
+        self._subs = []
+        for pub in (self._cmd, self._telemetry):
+            if pub is not None:
+                pub.close()
+        self._cmd = self._telemetry = None
+
+    def __enter__(self) -> LiveController:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    @property
+    def bad_messages(self) -> int:
+        return sum(sub.stats.bad for sub in self._subs)
+
+    # -- receive side (Zenoh threads): cheap only -------------------------------------------
+    def _on_state(self, state: RobotState) -> None:
+        self._newest_state = state
+        self.sync.add_state(state, now_ns=wall_ns())
+
+    def _on_frame(self, frame: TactileFrame) -> None:
+        self.sync.add_frame(frame, frame.capture_wall_ns, arrival_ns=wall_ns())
+
+    def _on_synced(self, item: SyncedFrame[TactileFrame]) -> None:
+        with self._cond:
+            if len(self._ready) == self._ready.maxlen:
+                self.stats.skipped += 1  # the queue drops its oldest: inference is far behind
+            self._ready.append(item)
+            self.stats.frames += 1
+            self._cond.notify()
+
+    # -- the clock --------------------------------------------------------------------------
+    def _clock_probe(self) -> None:
+        interval_s = self.sync_config.clock_probe_interval_ms * 1e-3
+        key = keys.finger_clock(self.finger_id)
+        while not self._stop.is_set():
+            t1 = wall_ns()
+            try:
+                result = query(self.session, key, ClockProbe(t1), expect=ClockReply, timeout_s=0.5)
+            except Exception as exc:  # a session closing under us ends the probe quietly
+                log.debug("clock probe failed: %r", exc)
+                result = None
+            t4 = wall_ns()
+            for reply in result.replies if result is not None else []:
+                if reply.t1_wall_ns != t1:
+                    continue
+                try:
+                    est = self.clock.add(ClockSample(t1, reply.t2_wall_ns, reply.t3_wall_ns, t4))
+                except ValueError as exc:
+                    log.warning("inconsistent clock reply: %s", exc)
+                    continue
+                if self._last_bound_ns is None or abs(est.error_bound_ns - self._last_bound_ns) > 50_000:
+                    log.info("finger clock offset %.3f ms, error bound +/- %.3f ms (%d probes)",
+                             est.offset_ns * 1e-6, est.error_bound_ns * 1e-6, est.samples)
+                    self._last_bound_ns = est.error_bound_ns
+                if self.viz is not None:
+                    self.viz.scalar("latency/clock_error_ms", est.error_bound_ns * 1e-6)
+            self._stop.wait(interval_s)
+
+    # -- inference thread -------------------------------------------------------------------
+    def _now_ns(self, fallback_ns: int) -> int:
+        if self.clock_mode == "sim":
+            newest = self.sync.states.newest_stamp_ns() if isinstance(self.sync, InterpolatingSync) \
+                else (self._newest_state.stamp_wall_ns if self._newest_state else None)
+            return max(newest or fallback_ns, fallback_ns)
+        return wall_ns()
+
+    def _inference(self) -> None:
+        context = self.loop.loop_config.context
+        while not self._stop.is_set():
+            with self._cond:
+                if not self._ready:
+                    self._cond.wait(timeout=0.005)
+                items = list(self._ready)
+                self._ready.clear()
+            self.sync.poll(wall_ns())
+            if not items:
+                continue
+            newest, older = items[-1], items[:-1]
+            if older:
+                self.stats.skipped += len(older)
+                self._event(f"skipped {len(older)} frame(s): inference fell behind", "WARN", newest)
+                for item in older[-(context - 1):] if context > 1 else []:
+                    decoded = self._decode(item)
+                    if decoded is not None:
+                        self.loop.observe(decoded[0])
+                if self.clock_mode == "sim":
+                    for item in older:  # a lockstep bridge waits for an answer to every frame
+                        self._answer_lapsed(item.frame)
+            try:
+                self._step(newest)
+            except Exception:
+                log.exception("control step failed on frame %d", newest.frame.seq)
+                self._answer_lapsed(newest.frame)
+
+    def _decode(self, item: SyncedFrame[TactileFrame]) -> tuple[FrameInput, Any] | None:
+        frame = item.frame
+        try:
+            bgr = frame_image(frame)
+        except DecodeError as exc:
+            self.stats.decode_errors += 1
+            self._event(f"decode error on frame {frame.seq}: {exc}", "ERROR", item)
+            return None
+        pose = item.pose
+        return FrameInput(seq=frame.seq, capture_ns=item.capture_local_ns,
+                          image=self._to_model_image(bgr),
+                          pose6=None if pose is None else pose.pose6,
+                          orientation_xyzw=None if pose is None else pose.orientation_xyzw,
+                          state=pose.state if pose is not None else self._newest_state), bgr
+
+    def _step(self, item: SyncedFrame[TactileFrame]) -> None:
+        t0 = time.perf_counter()
+        decoded = self._decode(item)
+        if decoded is None:
+            self._answer_lapsed(item.frame)
+            return
+        frame_in, bgr = decoded
+        result = self.loop.step(frame_in, self._now_ns(item.capture_local_ns))
+        compute_ms = (time.perf_counter() - t0) * 1e3
+        self._publish(item.frame, result, compute_ms)
+        self.stats.steps += 1
+        self.stats.compute_ms.append(compute_ms)
+        if result.lapsed:
+            self.stats.lapsed += 1
+        self._show(item, frame_in, bgr, result, compute_ms)
+
+    # -- publishing -------------------------------------------------------------------------
+    def _stamp(self, capture_remote_ns: int, compute_ms: float) -> int:
+        if self.clock_mode == "sim":
+            return capture_remote_ns + int(compute_ms * 1e6)
+        return wall_ns()
+
+    def _publish(self, frame: TactileFrame, result: StepResult, compute_ms: float) -> None:
+        assert self._cmd is not None and self._telemetry is not None
+        stamp = self._stamp(frame.capture_wall_ns, compute_ms)
+        self._cmd_seq += 1
+        self._cmd.put(YawCommand(
+            robot_id=self.robot_id, seq=self._cmd_seq, stamp_wall_ns=stamp,
+            yaw_rate_rad_s=result.yaw_rate_rad_s, pivot=result.pivot,
+            valid_for_ms=result.valid_for_ms, frame_seq=frame.seq,
+            frame_capture_wall_ns=frame.capture_wall_ns))
+        self.stats.commands += 1
+        now = self._now_ns(result.capture_ns)
+        self._telemetry.put(ControlTelemetry(
+            finger_id=self.finger_id, frame_seq=frame.seq, stamp_wall_ns=stamp,
+            capture_wall_ns=result.capture_ns, controller=self.controller_name,
+            in_contact=result.in_contact, s_t=result.s_t, s_ref=result.s_ref, s_hat=result.s_hat,
+            error=result.error, action_rad_s=result.yaw_rate_rad_s, compute_ms=compute_ms,
+            frame_age_ms=max(0.0, (now - result.capture_ns) * 1e-6),
+            skipped_frames=self.stats.skipped))
+
+    def _answer_lapsed(self, frame: TactileFrame) -> None:
+        if self._cmd is None:
+            return
+        self._cmd_seq += 1
+        self._cmd.put(YawCommand(
+            robot_id=self.robot_id, seq=self._cmd_seq,
+            stamp_wall_ns=self._stamp(frame.capture_wall_ns, 0.0), yaw_rate_rad_s=0.0, pivot=0.5,
+            valid_for_ms=0.0, frame_seq=frame.seq, frame_capture_wall_ns=frame.capture_wall_ns))
+        self.stats.commands += 1
+
+    def _publish_zero(self) -> None:
+        """The last word on shutdown: zero yaw, already lapsed, so the bridge holds the reference."""
+        assert self._cmd is not None
+        self._cmd_seq += 1
+        stamp = self._now_ns(wall_ns()) if self.clock_mode == "sim" else wall_ns()
+        self._cmd.put(YawCommand(robot_id=self.robot_id, seq=self._cmd_seq, stamp_wall_ns=stamp,
+                                 yaw_rate_rad_s=0.0, pivot=0.5, valid_for_ms=0.0, frame_seq=0,
+                                 frame_capture_wall_ns=0))
+        self.stats.commands += 1
+
+    # -- Rerun ------------------------------------------------------------------------------
+    def _event(self, text: str, level: str, item: SyncedFrame[TactileFrame] | None) -> None:
+        if level == "INFO":
+            log.info("%s", text)
+        else:
+            log.warning("%s", text)
+        if self.viz is not None:
+            if item is not None:
+                self.viz.event(text, level, item.frame.seq, item.capture_local_ns)
+            else:
+                self.viz.event(text, level)
+
+    def _show(self, item: SyncedFrame[TactileFrame], frame_in: FrameInput, bgr: Any,
+              result: StepResult, compute_ms: float) -> None:
+        for text in result.events:
+            level = "WARN" if ("lost" in text or "slip" in text or "old" in text) else "INFO"
+            self._event(text, level, item)
+        if self.viz is None or not self.viz.enabled:
+            return
+        with self._viz_cond:
+            if len(self._viz_queue) == self._viz_queue.maxlen:
+                self.viz_dropped += 1
+            self._viz_queue.append((item, frame_in, bgr, result, compute_ms, self.stats.skipped))
+            self._viz_cond.notify()
+
+    def _viz_worker(self) -> None:
+        """Rerun logging on its own thread: a slow viewer never delays a command."""
+        while True:
+            with self._viz_cond:
+                while not self._viz_queue and not self._stop.is_set():
+                    self._viz_cond.wait(timeout=0.05)
+                if not self._viz_queue:
+                    return  # stopped and drained
+                job = self._viz_queue.popleft()
+            try:
+                self._log_step(*job)
+            except Exception:
+                log.exception("rerun logging failed")
+
+    def _log_step(self, item: SyncedFrame[TactileFrame], frame_in: FrameInput, bgr: Any,
+                  result: StepResult, compute_ms: float, skipped: int) -> None:
+        viz = self.viz
+        assert viz is not None
+        seq, t = item.frame.seq, item.capture_local_ns
+        viz.frame(seq, t, np.asarray(bgr), frame_in.image)
+        if frame_in.state is not None:
+            viz.robot(seq, t, self._newest_state or frame_in.state)
+        viz.step(seq, t, s_t=result.s_t, s_ref=result.s_ref, s_hat=result.s_hat, error=result.error,
+                 command_rad_s=result.yaw_rate_rad_s, raw_rad_s=result.raw_rad_s,
+                 contact_score=result.contact_score, compute_ms=compute_ms,
+                 frame_age_ms=result.frame_age_ms, skipped=skipped,
+                 predictions=result.predictions, frame_period_s=self.loop.frame_period_s)
+        while self._sim_truth:
+            truth = self._sim_truth.popleft()
+            # In sim the render's stamp is on the same clock as the frame's capture stamp.
+            viz.sim_truth(seq, truth.stamp_wall_ns if self.clock_mode == "sim" else t, truth)

@@ -1,0 +1,5 @@
+"""Learned models: the Tactile Forward Model, the Contact Localisation Model, their inputs and folders.
+
+Heavy imports (torch) live in ``tfm``, ``clm`` and ``folder``; ``preprocess`` and
+``scaling`` need only numpy and OpenCV so a dataset tool can use them on their own.
+"""

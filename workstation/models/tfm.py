@@ -1,0 +1,184 @@
+"""Tactile Forward Model (thesis section 3.2.3, appendices A and B), in one file.
+
+Given c context frames and the robot poses over the whole window (c + h poses: the
+ones already reached and the planned ones), predict the next h tactile images.
+
+Per iteration t (frame x_t in, prediction of x_{t+1} out):
+
+    x_t (3, 64, 64)
+      -> conv 3->64 5x5, ReLU, maxpool 2 -> conv 64->128 5x5, ReLU, maxpool 2   (128, 16, 16)
+      -> ConvLSTM 128 (3x3)                                                  h1 (128, 16, 16)
+      -> concat the 12 pose channels (pose_t, pose_{t+1}) tiled to 16x16         (140, 16, 16)
+      -> ConvLSTM 140 (3x3)                                                  h2 (140, 16, 16)
+      -> conv 140->64 5x5, ReLU, upsample x2 -> conv 64->3 5x5, ReLU, upsample x2  (3, 64, 64)
+      -> skip: conv 6->3 5x5 over (decoded, x_t), tanh                   x_{t+1} (3, 64, 64)
+
+Iterations t = 0 .. c-2 only build up the ConvLSTM state (their outputs are never
+used, so the decoder is not run for them); from t = c-1 on each output is a
+prediction, and after the context the model's own prediction is the next input
+(autoregressive), unless teacher forcing feeds the true frame (training). A window of
+c + h frames therefore takes c + h - 1 iterations: 14 for c = 5, h = 10.
+
+Image range: the public interface is [0, 1] in and out. Inside, images live in
+[-1, 1] (x * 2 - 1), the range of the final tanh, so the skip connection sees the
+input frame in the same range as what it must produce; outputs go back as (y + 1) / 2.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+
+@dataclass(frozen=True)
+class TFMConfig:
+    context: int = 5  # c: observed frames that seed the rollout (thesis: 5)
+    horizon: int = 10  # h: frames predicted after the context (thesis: 10)
+    image_size: int = 64  # square input side, pixels; the encoder divides it by 4
+    image_channels: int = 3  # RGB
+    enc_channels: tuple[int, int] = (64, 128)  # the two encoder convs' outputs (appendix B)
+    dec_channels: int = 64  # first decoder conv's output (appendix B upconv1)
+    conv_kernel: int = 5  # encoder / decoder / skip conv kernel (appendix B)
+    lstm_kernel: int = 3  # ConvLSTM kernel (appendix B)
+    pose_dim: int = 6  # x, y, z, yaw, pitch, roll, min-max scaled
+
+    def __post_init__(self) -> None:
+        if self.context < 1 or self.horizon < 1:
+            raise ValueError(f"context and horizon must be >= 1, got {self.context}, {self.horizon}")
+        if self.image_size % 4 or self.image_size < 8:
+            raise ValueError(f"image_size must be a multiple of 4 and >= 8, got {self.image_size}")
+        if self.conv_kernel % 2 == 0 or self.lstm_kernel % 2 == 0:
+            raise ValueError("kernels must be odd so that 'same' padding keeps the size")
+
+    @property
+    def action_channels(self) -> int:
+        return 2 * self.pose_dim  # pose at t and pose at t+1
+
+    @property
+    def latent_size(self) -> int:
+        return self.image_size // 4
+
+    @property
+    def window(self) -> int:
+        return self.context + self.horizon
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["enc_channels"] = list(self.enc_channels)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TFMConfig:
+        known = {f for f in cls.__dataclass_fields__}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown TFMConfig fields {sorted(unknown)}")
+        kwargs = dict(d)
+        if "enc_channels" in kwargs:
+            kwargs["enc_channels"] = tuple(kwargs["enc_channels"])
+        return cls(**kwargs)
+
+
+LSTMState = tuple[Tensor, Tensor]  # (h, c), each (B, hidden, S, S)
+
+
+class ConvLSTMCell(nn.Module):
+    """Appendix A: one conv over (input, h) gives the four gates."""
+
+    def __init__(self, input_dim: int, hidden_dim: int, kernel_size: int) -> None:
+        super().__init__()
+        self.hidden_dim = hidden_dim
+        self.conv = nn.Conv2d(input_dim + hidden_dim, 4 * hidden_dim, kernel_size,
+                              padding=kernel_size // 2, bias=True)
+
+    def init_state(self, like: Tensor) -> LSTMState:
+        """Zero state ("total ignorance", thesis 3.2.2) for an input like ``like`` (B, C, S, S)."""
+        b, _, s, _ = like.shape
+        z = like.new_zeros(b, self.hidden_dim, s, s)  # (B, hidden, S, S)
+        return z, z
+
+    def forward(self, x: Tensor, state: LSTMState) -> LSTMState:
+        h_cur, c_cur = state
+        gates = self.conv(torch.cat([x, h_cur], dim=1))  # (B, 4*hidden, S, S)
+        i, f, o, g = torch.split(gates, self.hidden_dim, dim=1)  # 4 x (B, hidden, S, S)
+        c_next = torch.sigmoid(f) * c_cur + torch.sigmoid(i) * torch.tanh(g)
+        h_next = torch.sigmoid(o) * torch.tanh(c_next)
+        return h_next, c_next
+
+
+class TFM(nn.Module):
+    def __init__(self, config: TFMConfig | None = None) -> None:
+        super().__init__()
+        cfg = config or TFMConfig()
+        self.config = cfg
+        e1, e2 = cfg.enc_channels
+        k, pad = cfg.conv_kernel, cfg.conv_kernel // 2
+        hidden2 = e2 + cfg.action_channels  # 140: the second ConvLSTM carries the pose channels on
+        self.enc1 = nn.Conv2d(cfg.image_channels, e1, k, padding=pad)
+        self.enc2 = nn.Conv2d(e1, e2, k, padding=pad)
+        self.lstm1 = ConvLSTMCell(e2, e2, cfg.lstm_kernel)
+        self.lstm2 = ConvLSTMCell(hidden2, hidden2, cfg.lstm_kernel)
+        self.dec1 = nn.Conv2d(hidden2, cfg.dec_channels, k, padding=pad)
+        self.dec2 = nn.Conv2d(cfg.dec_channels, cfg.image_channels, k, padding=pad)
+        self.skip = nn.Conv2d(2 * cfg.image_channels, cfg.image_channels, k, padding=pad)
+        self.pool = nn.MaxPool2d(2, stride=2)
+        self.up = nn.Upsample(scale_factor=2, mode="nearest")
+
+    # The three stages are public so that the fast path (workstation/inference.py) can
+    # compose them differently (e.g. reuse encodings) while computing the same function.
+
+    def encode(self, x: Tensor) -> Tensor:
+        """(B, 3, H, W) in [-1, 1] -> (B, 128, H/4, W/4)."""
+        x = self.pool(torch.relu(self.enc1(x)))  # (B, 64, H/2, W/2)
+        return self.pool(torch.relu(self.enc2(x)))  # (B, 128, H/4, W/4)
+
+    def recur(self, z: Tensor, pose_now: Tensor, pose_next: Tensor,
+              state: tuple[LSTMState, LSTMState] | None) -> tuple[Tensor, tuple[LSTMState, LSTMState]]:
+        """One step of the two ConvLSTMs; z (B, 128, S, S), poses (B, 6) -> h2 (B, 140, S, S)."""
+        if state is None:
+            s1, s2 = self.lstm1.init_state(z), self.lstm2.init_state(z)
+        else:
+            s1, s2 = state
+        s1 = self.lstm1(z, s1)
+        b, _, s, _ = z.shape
+        action = torch.cat([pose_now, pose_next], dim=1)  # (B, 12)
+        tiles = action[:, :, None, None].expand(b, action.shape[1], s, s)  # (B, 12, S, S)
+        s2 = self.lstm2(torch.cat([s1[0], tiles], dim=1), s2)  # input (B, 140, S, S)
+        return s2[0], (s1, s2)
+
+    def decode(self, h2: Tensor, x: Tensor) -> Tensor:
+        """h2 (B, 140, S, S) and this iteration's input x (B, 3, H, W) in [-1, 1] -> next frame in [-1, 1]."""
+        y = self.up(torch.relu(self.dec1(h2)))  # (B, 64, 2S, 2S)
+        y = self.up(torch.relu(self.dec2(y)))  # (B, 3, 4S, 4S) = (B, 3, H, W)
+        return torch.tanh(self.skip(torch.cat([y, x], dim=1)))  # (B, 3, H, W)
+
+    def forward(self, frames: Tensor, poses: Tensor, teacher_forcing: bool = False) -> Tensor:
+        """frames (B, n, 3, H, W) in [0, 1] with n >= c (n >= c+h-1 for teacher forcing),
+        poses (B, c+h, 6) scaled -> predictions (B, h, 3, H, W) in [0, 1] of frames c .. c+h-1."""
+        cfg = self.config
+        c, h = cfg.context, cfg.horizon
+        b, n = frames.shape[:2]
+        if frames.ndim != 5 or frames.shape[2:] != (cfg.image_channels, cfg.image_size, cfg.image_size):
+            raise ValueError(f"frames must be (B, n, {cfg.image_channels}, {cfg.image_size}, "
+                             f"{cfg.image_size}), got {tuple(frames.shape)}")
+        if poses.shape != (b, c + h, cfg.pose_dim):
+            raise ValueError(f"poses must be (B={b}, {c + h}, {cfg.pose_dim}), got {tuple(poses.shape)}")
+        need = c + h - 1 if teacher_forcing else c
+        if n < need:
+            raise ValueError(f"{'teacher forcing' if teacher_forcing else 'prediction'} needs >= {need} "
+                             f"frames, got {n}")
+        x_all = frames * 2.0 - 1.0  # (B, n, 3, H, W) in [-1, 1]
+        state: tuple[LSTMState, LSTMState] | None = None
+        outputs: list[Tensor] = []
+        prev = x_all[:, 0]
+        for t in range(c + h - 1):
+            x = x_all[:, t] if (t < c or teacher_forcing) else prev  # (B, 3, H, W)
+            h2, state = self.recur(self.encode(x), poses[:, t], poses[:, t + 1], state)
+            if t >= c - 1:
+                prev = self.decode(h2, x)
+                outputs.append(prev)
+        pred = torch.stack(outputs, dim=1)  # (B, h, 3, H, W) in [-1, 1]
+        return (pred + 1.0) * 0.5

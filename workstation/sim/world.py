@@ -1,0 +1,257 @@
+"""The simulated world: a kinematically driven half-cone finger pushing flexible stems.
+
+    from workstation.sim.scene import SceneConfig
+    from workstation.sim.world import SimWorld
+    world = SimWorld(SceneConfig(scene="single", zone=3, seed=1), timestep_s=0.001)
+    for _ in range(1000):
+        world.step(np.array([0.0, 0.025, 0.0]), np.zeros(3))
+    print(world.truth().s)
+
+The finger follows exactly the base-frame twist each ``step`` receives (linear
+velocity of F's origin, angular velocity, both in the base frame), like a robot
+under a Cartesian velocity controller that tracks perfectly. It is a heavy free
+body whose pose and velocity are set before every physics step, so contacts see
+the true finger velocity (friction drags stems along) and cannot push it away.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import numpy.typing as npt
+
+from workstation.geometry import FINGER_LENGTH_M, integrate_pose, quat_normalize, quat_to_matrix
+from workstation.sim.mjcf import FINGER_BODY, FINGER_GEOM, build_spec
+from workstation.sim.renderer import MembraneContact, RendererConfig, TactileRenderer
+from workstation.sim.scene import SceneConfig, SceneLayout, sample_layout
+
+Array = npt.NDArray[np.float64]
+
+LOST_AFTER_S = 0.05  # out of contact this long (after a contact) counts as lost, not a bounce
+MIN_TIMESTEP_S = 0.0005
+MAX_TIMESTEP_S = 0.002  # above this the stiff rod constraints stop holding its length
+
+
+@dataclass(frozen=True)
+class ContactTruth:
+    """Ground truth of the finger's contacts after the latest step."""
+
+    in_contact: bool  # the target stem's rod touches the membrane
+    s: float | None  # target stem's contact projected on the finger axis / length (0 base, 1 tip)
+    normal_force_n: float  # target stem's total normal force on the membrane
+    points_F: Array  # (N, 3) every contact point on the finger (any stem, berry, leaf), in F
+    lost: bool  # the target was in contact earlier and has been out of contact >= LOST_AFTER_S
+    total_normal_force_n: float = 0.0  # every contact on the membrane together
+    contacts: tuple[MembraneContact, ...] = field(default=(), repr=False)  # what the renderer draws
+
+
+@dataclass(frozen=True)
+class SimState:
+    """A snapshot to roll the world forward and come back (``SimWorld.set_state``)."""
+
+    physics: Array  # mj_getState(mjSTATE_INTEGRATION)
+    position_m: Array
+    orientation_xyzw: Array
+    steps: int
+    ever_in_contact: bool
+    out_of_contact_s: float
+    truth: ContactTruth
+
+
+class SimWorld:
+    """One scene in MuJoCo, stepped at ``timestep_s`` (default 1 ms, the bridge's 1 kHz)."""
+
+    def __init__(self, scene: SceneConfig, timestep_s: float = 0.001, robot_mjcf: Path | None = None,
+                 renderer: RendererConfig | None = None) -> None:
+        if not (math.isfinite(timestep_s) and MIN_TIMESTEP_S <= timestep_s <= MAX_TIMESTEP_S):
+            raise ValueError(f"timestep_s must be in [{MIN_TIMESTEP_S}, {MAX_TIMESTEP_S}], got {timestep_s}")
+        self.scene = scene
+        self.timestep_s = timestep_s
+        self.layout: SceneLayout = sample_layout(scene)
+        self.spec = build_spec(scene, self.layout, timestep_s, robot_mjcf)
+        self.model = self.spec.compile()
+        self.data = mujoco.MjData(self.model)
+        self.renderer = TactileRenderer(renderer or RendererConfig(), seed=scene.seed)
+        self._finger_geom = self.model.geom(FINGER_GEOM).id
+        finger_body = self.model.body(FINGER_BODY).id
+        jnt = int(self.model.body_jntadr[finger_body])
+        self._qpos_adr = int(self.model.jnt_qposadr[jnt])
+        self._qvel_adr = int(self.model.jnt_dofadr[jnt])
+        self._target_flex = 0
+        self._state_spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        self._state_size = mujoco.mj_stateSize(self.model, self._state_spec)
+        self._truth: ContactTruth | None = None
+        self.reset()
+
+    # -- lifecycle ---------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Back to the scene's start: stems at rest, finger at its default pose, time 0."""
+        mujoco.mj_resetData(self.model, self.data)
+        yaw = self.layout.finger_yaw_rad
+        self._pos = np.asarray(self.layout.finger_position_m, float)
+        self._quat = np.array([0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)])
+        self._write_finger_pose()
+        self._write_finger(np.zeros(3), np.zeros(3))
+        mujoco.mj_forward(self.model, self.data)
+        self._steps = 0
+        self._ever = False
+        self._out_s = 0.0
+        self._truth = _with_lost(self._compute_truth(), False)
+
+    @property
+    def time_s(self) -> float:
+        return self._steps * self.timestep_s
+
+    @property
+    def steps(self) -> int:
+        return self._steps
+
+    def finger_pose(self) -> tuple[Array, Array]:
+        """Pose of F in the base frame: position (3,) m and quaternion (x, y, z, w)."""
+        return self._pos.copy(), self._quat.copy()
+
+    # -- stepping ----------------------------------------------------------------------------
+
+    def step(self, linear_m_s: npt.ArrayLike, angular_rad_s: npt.ArrayLike) -> None:
+        """Advance one timestep with F moving at this base-frame twist."""
+        v = np.asarray(linear_m_s, float).reshape(-1)
+        w = np.asarray(angular_rad_s, float).reshape(-1)
+        if v.shape != (3,) or w.shape != (3,) or not (np.all(np.isfinite(v)) and np.all(np.isfinite(w))):
+            raise ValueError(f"twist must be two finite 3-vectors, got {v!r}, {w!r}")
+        self._write_finger(v, w)
+        mujoco.mj_step(self.model, self.data)
+        # The finger is kinematic: whatever the contacts did to the heavy body, it goes where told.
+        if w[0] == 0.0 and w[1] == 0.0 and w[2] == 0.0:  # pure translation: skip the quaternion maths
+            self._pos = self._pos + v * self.timestep_s
+        else:
+            self._pos, self._quat = integrate_pose(self._pos, self._quat, v, w, self.timestep_s)
+        self._write_finger_pose()
+        self._steps += 1
+        # Only "is the target touching" is needed every step (for the lost debounce); the full
+        # truth (points, forces, what the renderer draws) is built when someone asks for it.
+        self._truth = None
+        if self._target_touching():
+            self._ever = True
+            self._out_s = 0.0
+        elif self._ever:
+            self._out_s += self.timestep_s
+
+    def _target_touching(self) -> bool:
+        # A plain loop: there are a handful of contacts, and numpy on arrays that small costs 10x more.
+        d = self.data
+        fg = self._finger_geom
+        for i in range(int(d.ncon)):
+            c = d.contact[i]
+            g1, g2 = int(c.geom[0]), int(c.geom[1])
+            if g1 != fg and g2 != fg:
+                continue
+            other = int(c.flex[1]) if g1 == fg else int(c.flex[0])
+            # Elliptic cones: the first row of a contact's constraint block is its normal force.
+            if other == self._target_flex and d.efc_force[c.efc_address] > 0.0:
+                return True
+        return False
+
+    def _write_finger_pose(self) -> None:
+        qa = self._qpos_adr
+        self.data.qpos[qa:qa + 3] = self._pos
+        x, y, z, qw = self._quat
+        self.data.qpos[qa + 3:qa + 7] = (qw, x, y, z)  # MuJoCo quaternions are (w, x, y, z)
+
+    def _write_finger(self, v: Array, w: Array) -> None:
+        """Pose and twist of the finger body before a step (the pose is already there after one)."""
+        va = self._qvel_adr
+        self.data.qvel[va:va + 3] = v
+        # A free joint's angular velocity is in the body frame.
+        if w[0] == 0.0 and w[1] == 0.0 and w[2] == 0.0:
+            self.data.qvel[va + 3:va + 6] = 0.0
+        else:
+            self.data.qvel[va + 3:va + 6] = quat_to_matrix(self._quat).T @ w
+
+    # -- ground truth ------------------------------------------------------------------------
+
+    def truth(self) -> ContactTruth:
+        """Contacts after the latest step (computed on first call, then cached until the next step)."""
+        if self._truth is None:
+            self._truth = _with_lost(self._compute_truth(), self._ever and self._out_s >= LOST_AFTER_S)
+        return self._truth
+
+    def _compute_truth(self) -> ContactTruth:
+        m, d = self.model, self.data
+        rot = quat_to_matrix(self._quat)
+        contacts: list[MembraneContact] = []
+        points: list[Array] = []
+        target_x: list[float] = []
+        target_f: list[float] = []
+        total = 0.0
+        f6 = np.zeros(6)
+        for i in range(d.ncon):
+            c = d.contact[i]
+            g1, g2 = int(c.geom[0]), int(c.geom[1])
+            if self._finger_geom not in (g1, g2):
+                continue
+            mujoco.mj_contactForce(m, d, i, f6)
+            fn = max(float(f6[0]), 0.0)
+            frame = np.asarray(c.frame, float).reshape(3, 3)
+            # Force on geom2 from geom1, in world; the finger gets its own share with the right sign.
+            f_world = frame.T @ f6[:3]
+            if g1 == self._finger_geom:
+                f_world = -f_world
+            p_f = rot.T @ (np.asarray(c.pos, float) - self._pos)
+            f_f = rot.T @ f_world
+            normal_f = rot.T @ (frame[0] if g2 == self._finger_geom else -frame[0])
+            shear_f = f_f - float(np.dot(f_f, normal_f)) * normal_f
+            contacts.append(MembraneContact(point_F=p_f, normal_force_n=fn, shear_F=shear_f))
+            points.append(p_f)
+            total += fn
+            other_flex = int(c.flex[0]) if g1 != self._finger_geom else int(c.flex[1])
+            if other_flex == self._target_flex and fn > 0.0:
+                target_x.append(float(p_f[0]))
+                target_f.append(fn)
+        in_contact = bool(target_f)
+        s: float | None = None
+        fn_target = float(sum(target_f))
+        if in_contact:
+            xs = np.asarray(target_x)
+            s = float(np.clip(np.dot(xs, target_f) / fn_target / FINGER_LENGTH_M, 0.0, 1.0))
+        pts = np.asarray(points, float).reshape(-1, 3)
+        return ContactTruth(in_contact=in_contact, s=s, normal_force_n=fn_target, points_F=pts,
+                            lost=False, total_normal_force_n=total, contacts=tuple(contacts))
+
+    # -- rendering ---------------------------------------------------------------------------
+
+    def render(self) -> np.ndarray:
+        """The tactile camera image for the current contacts: (H, W, 3) uint8 BGR."""
+        return self.renderer.render(self.truth().contacts, frame_index=self._steps)
+
+    # -- snapshots ---------------------------------------------------------------------------
+
+    def get_state(self) -> SimState:
+        phys = np.empty(self._state_size)
+        mujoco.mj_getState(self.model, self.data, phys, self._state_spec)
+        return SimState(physics=phys, position_m=self._pos.copy(), orientation_xyzw=self._quat.copy(),
+                        steps=self._steps, ever_in_contact=self._ever, out_of_contact_s=self._out_s,
+                        truth=self.truth())
+
+    def set_state(self, state: SimState) -> None:
+        if state.physics.shape != (self._state_size,):
+            raise ValueError(f"state is for another model: {state.physics.shape} != ({self._state_size},)")
+        mujoco.mj_setState(self.model, self.data, state.physics, self._state_spec)
+        self._pos = state.position_m.copy()
+        self._quat = quat_normalize(state.orientation_xyzw)
+        self._steps = state.steps
+        self._ever = state.ever_in_contact
+        self._out_s = state.out_of_contact_s
+        self._truth = state.truth
+        # Derived quantities (body poses) for callers that read self.data; does not change the next step.
+        mujoco.mj_forward(self.model, self.data)
+
+
+def _with_lost(t: ContactTruth, lost: bool) -> ContactTruth:
+    return ContactTruth(in_contact=t.in_contact, s=t.s, normal_force_n=t.normal_force_n, points_F=t.points_F,
+                        lost=lost and not t.in_contact, total_normal_force_n=t.total_normal_force_n,
+                        contacts=t.contacts)

@@ -1,0 +1,562 @@
+"""Pairing tactile frames with robot poses: two selectable policies.
+
+``approximate``
+    A port of ROS ``message_filters``' ApproximateTime policy (the C++ algorithm
+    of ``approximate_time.h``): one queue per topic; among the queue heads the
+    candidate set minimising the spread between its earliest and latest message
+    is searched with a *pivot* (the topic of the latest head of the first
+    candidate); a later candidate must beat the current one by the age penalty;
+    a candidate is published as soon as it is proven optimal, either because the
+    pivot's message is the earliest head (all candidates for the pivot seen) or
+    because any future candidate must contain ``[pivot_time, end_time]``, which
+    is already too wide. Empty queues take *virtual* heads from the per-topic
+    ``inter_message_lower_bound`` to prove optimality earlier. Queue overflow
+    drops the oldest message of that topic. The lab ran it with queue 1 and a
+    slop (``max_interval``) of 0.1 s on arrival times.
+
+``interpolate`` (default)
+    The robot pose at each frame's exposure instant, interpolated from the 1 kHz
+    RobotState stream (position linearly, orientation by slerp), after mapping the
+    finger's capture stamp onto the workstation's clock with the NTP-style
+    estimate of :class:`protocol.clock.OffsetEstimator`. A frame is paired only
+    when states bracket its instant within ``max_gap_ms`` (or the newest state is
+    at most ``max_extrapolation_ms`` old), so a pairing is never further apart
+    than that bound; frames come out in time order; every buffer is bounded.
+"""
+
+from __future__ import annotations
+
+import bisect
+import logging
+import threading
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Generic, TypeVar
+
+import numpy as np
+import numpy.typing as npt
+
+from protocol.clock import ClockSample, OffsetEstimate, OffsetEstimator
+from protocol.messages import RobotState
+from workstation.geometry import pose6, quat_normalize, slerp
+
+log = logging.getLogger(__name__)
+
+T = TypeVar("T")
+SYNC_POLICIES = ("interpolate", "approximate")
+TIME_SOURCES = ("arrival", "stamp")
+
+
+# ---------------------------------------------------------------------------
+# approximate: ROS message_filters ApproximateTime
+# ---------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Stamped(Generic[T]):
+    """A message with the time the policy sorts it by (ns on one clock)."""
+
+    time_ns: int
+    item: T
+
+
+class ApproximateTimeSynchronizer(Generic[T]):
+    """ApproximateTime over ``num_topics`` queues; ``callback`` gets one Stamped per topic.
+
+    ``max_interval_ns`` (the Python API's ``slop``) bounds the spread of a published
+    set; ``age_penalty`` makes newer candidates need to be that much better
+    (ROS default 0.1); ``inter_message_lower_bounds_ns`` are optional minimum
+    periods per topic (0 = unknown) used for the virtual heads. Not re-entrant
+    from ``callback``; thread-safe otherwise.
+    """
+
+    def __init__(self, num_topics: int, callback: Callable[[tuple[Stamped[T], ...]], None], *,
+                 queue_size: int = 1, max_interval_ns: int | None = None, age_penalty: float = 0.1,
+                 inter_message_lower_bounds_ns: tuple[int, ...] | None = None) -> None:
+        if num_topics < 2:
+            raise ValueError(f"ApproximateTime needs at least 2 topics, got {num_topics}")
+        if queue_size < 1:
+            raise ValueError(f"queue_size must be >= 1, got {queue_size}")
+        if age_penalty < 0:
+            raise ValueError(f"age_penalty must be >= 0, got {age_penalty}")
+        bounds = inter_message_lower_bounds_ns or (0,) * num_topics
+        if len(bounds) != num_topics or any(b < 0 for b in bounds):
+            raise ValueError("inter_message_lower_bounds_ns needs one value >= 0 per topic")
+        self._n = num_topics
+        self._callback = callback
+        self._queue_size = queue_size
+        # ROS's default max interval is "infinite" (Duration::max).
+        self._max_interval_ns = max_interval_ns if max_interval_ns is not None else 2**62
+        self._age_penalty = age_penalty
+        self._bounds = tuple(bounds)
+        self._deques: list[deque[Stamped[T]]] = [deque() for _ in range(num_topics)]
+        self._past: list[list[Stamped[T]]] = [[] for _ in range(num_topics)]
+        self._candidate: tuple[Stamped[T], ...] | None = None
+        self._candidate_start = 0
+        self._candidate_end = 0
+        self._pivot: int | None = None
+        self._pivot_time = 0
+        self._num_non_empty = 0
+        self._has_dropped = [False] * num_topics
+        self._warned_bound = [False] * num_topics
+        self._lock = threading.Lock()
+        self.published = 0
+        self.dropped = [0] * num_topics  # messages dropped by queue overflow or as too old
+
+    def add(self, topic: int, time_ns: int, item: T) -> None:
+        if not 0 <= topic < self._n:
+            raise ValueError(f"topic must be in 0..{self._n - 1}, got {topic}")
+        with self._lock:
+            q = self._deques[topic]
+            q.append(Stamped(int(time_ns), item))
+            if len(q) == 1:
+                self._num_non_empty += 1
+                if self._num_non_empty == self._n:
+                    self._process()
+            else:
+                self._check_inter_message_bound(topic)
+            # process() may leave queue_size + 1 messages in this queue.
+            if len(q) + len(self._past[topic]) > self._queue_size:
+                self._num_non_empty = 0
+                for i in range(self._n):
+                    self._recover_all(i)
+                q.popleft()
+                self.dropped[topic] += 1
+                self._has_dropped[topic] = True
+                if self._pivot is not None:
+                    self._candidate = None
+                    self._pivot = None
+                    self._process()
+
+    def queued(self) -> int:
+        """Messages held (queues + candidate search), for memory bounds."""
+        return sum(len(q) for q in self._deques) + sum(len(p) for p in self._past)
+
+    def _check_inter_message_bound(self, topic: int) -> None:
+        if self._warned_bound[topic] or self._bounds[topic] == 0:
+            return
+        q = self._deques[topic]
+        previous = q[-2].time_ns if len(q) >= 2 else (self._past[topic][-1].time_ns
+                                                       if self._past[topic] else None)
+        if previous is not None and q[-1].time_ns - previous < self._bounds[topic]:
+            log.warning("topic %d: messages %d ns apart, below its inter_message_lower_bound %d ns",
+                        topic, q[-1].time_ns - previous, self._bounds[topic])
+            self._warned_bound[topic] = True
+
+    # -- the queue moves of the C++ implementation --------------------------------------
+    def _delete_front(self, i: int) -> None:
+        self._deques[i].popleft()
+        self.dropped[i] += 1
+        if not self._deques[i]:
+            self._num_non_empty -= 1
+
+    def _move_front_to_past(self, i: int) -> None:
+        self._past[i].append(self._deques[i].popleft())
+        if not self._deques[i]:
+            self._num_non_empty -= 1
+
+    def _make_candidate(self) -> None:
+        self._candidate = tuple(q[0] for q in self._deques)
+        for p in self._past:
+            p.clear()
+
+    def _recover(self, i: int, count: int) -> None:
+        v, q = self._past[i], self._deques[i]
+        for _ in range(count):
+            q.appendleft(v.pop())
+        if q:
+            self._num_non_empty += 1
+
+    def _recover_all(self, i: int) -> None:
+        self._recover(i, len(self._past[i]))
+
+    def _recover_and_delete(self, i: int) -> None:
+        v, q = self._past[i], self._deques[i]
+        while v:
+            q.appendleft(v.pop())
+        q.popleft()
+        if q:
+            self._num_non_empty += 1
+
+    def _publish_candidate(self) -> None:
+        candidate = self._candidate
+        assert candidate is not None
+        self._candidate = None
+        self._pivot = None
+        self._num_non_empty = 0
+        for i in range(self._n):
+            self._recover_and_delete(i)
+        self.published += 1
+        self._callback(candidate)
+
+    # -- interval boundaries: ties resolve as in the C++ (start: lowest index, end: highest) --
+    def _boundary(self, times: list[int], end: bool) -> tuple[int, int]:
+        index, time = 0, times[0]
+        for i in range(1, self._n):
+            if (times[i] < time) ^ end:
+                index, time = i, times[i]
+        return index, time
+
+    def _heads(self) -> list[int]:
+        return [q[0].time_ns for q in self._deques]
+
+    def _virtual_time(self, i: int) -> int:
+        q = self._deques[i]
+        if q:
+            return q[0].time_ns
+        last = self._past[i][-1].time_ns  # non-empty: we hold a candidate
+        return max(last + self._bounds[i], self._pivot_time)
+
+    def _worse(self, end_time: int, other_ns: int) -> bool:
+        return (end_time - self._candidate_end) * (1 + self._age_penalty) >= other_ns - self._candidate_start
+
+    def _process(self) -> None:
+        while self._num_non_empty == self._n:
+            heads = self._heads()
+            end_index, end_time = self._boundary(heads, end=True)
+            start_index, start_time = self._boundary(heads, end=False)
+            for i in range(self._n):
+                if i != end_index:
+                    self._has_dropped[i] = False
+            if self._pivot is None:
+                if end_time - start_time > self._max_interval_ns:
+                    self._delete_front(start_index)
+                    continue
+                if self._has_dropped[end_index]:
+                    self._delete_front(start_index)
+                    continue
+                self._make_candidate()
+                self._candidate_start, self._candidate_end = start_time, end_time
+                self._pivot, self._pivot_time = end_index, end_time
+                self._move_front_to_past(start_index)
+            else:
+                if self._worse(end_time, start_time):
+                    self._move_front_to_past(start_index)
+                else:
+                    self._make_candidate()
+                    self._candidate_start, self._candidate_end = start_time, end_time
+                    self._move_front_to_past(start_index)
+            if start_index == self._pivot:
+                self._publish_candidate()
+            elif self._worse(end_time, self._pivot_time):
+                self._publish_candidate()
+            elif self._num_non_empty < self._n:
+                self._virtual_search()
+
+    def _virtual_search(self) -> None:
+        moves = [0] * self._n
+        while True:
+            times = [self._virtual_time(i) for i in range(self._n)]
+            _, end_time = self._boundary(times, end=True)
+            start_index, start_time = self._boundary(times, end=False)
+            if self._worse(end_time, self._pivot_time):
+                self._publish_candidate()
+                return
+            if not self._worse(end_time, start_time):
+                self._num_non_empty = 0
+                for i in range(self._n):
+                    self._recover(i, moves[i])
+                return
+            # start_index is never the pivot here (see the C++ comment): its deque is non-empty.
+            self._move_front_to_past(start_index)
+            moves[start_index] += 1
+
+
+# ---------------------------------------------------------------------------
+# interpolate: pose at the exposure instant
+# ---------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class SyncConfig:
+    """The ``[sync]`` table: how frames are paired with robot poses."""
+
+    policy: str = "interpolate"  # interpolate | approximate
+    # interpolate
+    max_gap_ms: float = 20.0  # bracketing states further apart than this: no pose
+    max_extrapolation_ms: float = 5.0  # newest state at most this old before the frame: hold it
+    max_wait_ms: float = 30.0  # wait this long after a frame arrives for a later state
+    state_buffer: int = 4000  # RobotStates kept (4 s at 1 kHz)
+    pending_frames: int = 8  # frames waiting for states; oldest released beyond this
+    clock_probe_interval_ms: float = 200.0  # NTP-style probes of the finger's clock
+    clock_window: int = 32  # probes the offset estimate chooses from (minimum delay wins)
+    # approximate
+    queue_size: int = 1  # per topic (the lab's value)
+    max_interval_ms: float = 100.0  # the lab's slop of 0.1 s
+    age_penalty: float = 0.1  # ROS default
+    time_source: str = "arrival"  # arrival (as the lab) | stamp (capture / state stamps)
+    frame_lower_bound_ms: float = 0.0  # inter_message_lower_bound of frames (0 = unknown)
+    state_lower_bound_ms: float = 0.0  # inter_message_lower_bound of states (0 = unknown)
+
+    def __post_init__(self) -> None:
+        if self.policy not in SYNC_POLICIES:
+            raise ValueError(f"policy must be one of {SYNC_POLICIES}, got {self.policy!r}")
+        if self.time_source not in TIME_SOURCES:
+            raise ValueError(f"time_source must be one of {TIME_SOURCES}, got {self.time_source!r}")
+        for name in ("max_gap_ms", "max_wait_ms", "clock_probe_interval_ms", "max_interval_ms"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("max_extrapolation_ms", "age_penalty", "frame_lower_bound_ms",
+                     "state_lower_bound_ms"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("state_buffer", "pending_frames", "clock_window", "queue_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class SyncedPose:
+    """The robot pose paired with one frame."""
+
+    time_ns: int  # the instant the pose is for (workstation clock)
+    position_m: npt.NDArray[np.float64]
+    orientation_xyzw: npt.NDArray[np.float64]
+    pose6: npt.NDArray[np.float64]  # x, y, z, yaw, pitch, roll
+    state: RobotState  # the state nearest that instant (push spec, phase...)
+    gap_ns: int  # the largest distance from the instant to a state used
+
+
+class ClockMapper:
+    """Finger clock -> workstation clock; identity until (or unless) probes arrive.
+
+    ``identity=True`` is the sim clock: the finger stamps frames with the bridge's
+    sim stamps already, so no mapping applies.
+    """
+
+    def __init__(self, window: int = 32, identity: bool = False) -> None:
+        self.identity = identity
+        self._estimator = OffsetEstimator(window)
+        self._lock = threading.Lock()
+        self._estimate: OffsetEstimate | None = None
+
+    def add(self, sample: ClockSample) -> OffsetEstimate:
+        with self._lock:
+            self._estimate = self._estimator.add(sample)
+            return self._estimate
+
+    @property
+    def estimate(self) -> OffsetEstimate | None:
+        with self._lock:
+            return self._estimate
+
+    def to_local_ns(self, remote_ns: int) -> int:
+        estimate = self.estimate
+        if self.identity or estimate is None:
+            return int(remote_ns)
+        return round(remote_ns - estimate.offset_ns)
+
+
+class StateBuffer:
+    """The last ``capacity`` RobotStates in stamp order, with interpolation."""
+
+    def __init__(self, capacity: int = 4000) -> None:
+        if capacity < 2:
+            raise ValueError(f"capacity must be >= 2, got {capacity}")
+        self.capacity = capacity
+        self._stamps: list[int] = []
+        self._states: list[RobotState] = []
+        self._lock = threading.Lock()
+        self.out_of_order = 0
+
+    def __len__(self) -> int:
+        return len(self._stamps)
+
+    def add(self, state: RobotState, stamp_ns: int | None = None) -> bool:
+        t = state.stamp_wall_ns if stamp_ns is None else int(stamp_ns)
+        with self._lock:
+            if self._stamps and t <= self._stamps[-1]:
+                self.out_of_order += 1
+                return False
+            self._stamps.append(t)
+            self._states.append(state)
+            # Trim in batches so appending stays O(1) amortised.
+            if len(self._stamps) > self.capacity + self.capacity // 4:
+                del self._stamps[: len(self._stamps) - self.capacity]
+                del self._states[: len(self._states) - self.capacity]
+            return True
+
+    def newest(self) -> RobotState | None:
+        with self._lock:
+            return self._states[-1] if self._states else None
+
+    def newest_stamp_ns(self) -> int | None:
+        with self._lock:
+            return self._stamps[-1] if self._stamps else None
+
+    def pose_at(self, t_ns: int, max_gap_ns: int, max_extrapolation_ns: int) -> SyncedPose | None:
+        """The pose at ``t_ns``, or None when no state lies close enough on both sides."""
+        with self._lock:
+            if not self._stamps:
+                return None
+            j = bisect.bisect_left(self._stamps, t_ns)
+            if j < len(self._stamps) and self._stamps[j] == t_ns:
+                s = self._states[j]
+                return _synced(t_ns, np.asarray(s.position_m, float),
+                               np.asarray(s.orientation_xyzw, float), s, 0)
+            if j == len(self._stamps):
+                age = t_ns - self._stamps[-1]
+                if age > max_extrapolation_ns:
+                    return None
+                s = self._states[-1]
+                return _synced(t_ns, np.asarray(s.position_m, float),
+                               np.asarray(s.orientation_xyzw, float), s, age)
+            if j == 0:
+                return None  # before the buffer: never invent the past
+            t0, t1 = self._stamps[j - 1], self._stamps[j]
+            if t1 - t0 > max_gap_ns:
+                return None
+            s0, s1 = self._states[j - 1], self._states[j]
+        a = (t_ns - t0) / (t1 - t0)
+        p = (1 - a) * np.asarray(s0.position_m, float) + a * np.asarray(s1.position_m, float)
+        q = quat_normalize(slerp(s0.orientation_xyzw, s1.orientation_xyzw, a))
+        nearest = s0 if a < 0.5 else s1
+        return _synced(t_ns, p, q, nearest, max(t_ns - t0, t1 - t_ns))
+
+
+def _synced(t_ns: int, p: npt.NDArray[np.float64], q: npt.NDArray[np.float64], state: RobotState,
+            gap_ns: int) -> SyncedPose:
+    return SyncedPose(t_ns, p, q, pose6(p, q), state, int(gap_ns))
+
+
+@dataclass
+class SyncStats:
+    frames: int = 0
+    paired: int = 0
+    unpaired: int = 0  # frames released without a pose (no state close enough)
+    out_of_order: int = 0  # frames older than the last one released: dropped
+    overflow: int = 0  # frames released early because too many were pending
+
+
+@dataclass(frozen=True)
+class SyncedFrame(Generic[T]):
+    """A frame with its local capture instant and (when within bounds) its pose."""
+
+    frame: T
+    capture_local_ns: int
+    pose: SyncedPose | None
+
+
+@dataclass
+class _Pending(Generic[T]):
+    frame: T
+    t_local_ns: int
+    arrival_ns: int
+
+
+class InterpolatingSync(Generic[T]):
+    """Releases each frame with the pose at its exposure instant (see module docstring).
+
+    Feed states with :meth:`add_state`, frames with :meth:`add_frame`; call
+    :meth:`poll` with the current time so that a frame with no later state is
+    still released after ``max_wait_ms``. Released frames go to ``on_output`` in
+    time order.
+    """
+
+    def __init__(self, config: SyncConfig, on_output: Callable[[SyncedFrame[T]], None],
+                 clock: ClockMapper | None = None, states: StateBuffer | None = None) -> None:
+        self.config = config
+        self.clock = clock or ClockMapper(config.clock_window)
+        self.states = states or StateBuffer(config.state_buffer)
+        self._on_output = on_output
+        self._pending: deque[_Pending[T]] = deque()
+        self._last_out_ns: int | None = None
+        self._lock = threading.Lock()
+        self.stats = SyncStats()
+        self._max_gap_ns = int(config.max_gap_ms * 1e6)
+        self._max_extrap_ns = int(config.max_extrapolation_ms * 1e6)
+        self._max_wait_ns = int(config.max_wait_ms * 1e6)
+
+    def add_state(self, state: RobotState, now_ns: int | None = None) -> None:
+        self.states.add(state)
+        self.poll(now_ns)
+
+    def add_frame(self, frame: T, capture_remote_ns: int, arrival_ns: int) -> None:
+        t_local = self.clock.to_local_ns(capture_remote_ns)
+        with self._lock:
+            self.stats.frames += 1
+            self._pending.append(_Pending(frame, t_local, arrival_ns))
+        self.poll(arrival_ns)
+
+    def pending(self) -> int:
+        return len(self._pending)
+
+    def poll(self, now_ns: int | None = None) -> None:
+        """Release every pending frame whose pose is settled (or whose wait is over)."""
+        out: list[SyncedFrame[T]] = []
+        with self._lock:
+            newest = self.states.newest_stamp_ns()
+            while self._pending:
+                head = self._pending[0]
+                settled = newest is not None and newest >= head.t_local_ns
+                waited = now_ns is not None and now_ns - head.arrival_ns >= self._max_wait_ns
+                overflow = len(self._pending) > self.config.pending_frames
+                if not (settled or waited or overflow):
+                    break
+                self._pending.popleft()
+                if overflow and not (settled or waited):
+                    self.stats.overflow += 1
+                if self._last_out_ns is not None and head.t_local_ns <= self._last_out_ns:
+                    self.stats.out_of_order += 1
+                    continue
+                self._last_out_ns = head.t_local_ns
+                pose = self.states.pose_at(head.t_local_ns, self._max_gap_ns, self._max_extrap_ns)
+                if pose is None:
+                    self.stats.unpaired += 1
+                else:
+                    self.stats.paired += 1
+                out.append(SyncedFrame(head.frame, head.t_local_ns, pose))
+        for item in out:
+            self._on_output(item)
+
+
+def pose_from_state(state: RobotState) -> SyncedPose:
+    """The pose a state itself carries (the approximate policy pairs whole states)."""
+    p = np.asarray(state.position_m, float)
+    q = np.asarray(state.orientation_xyzw, float)
+    return _synced(state.stamp_wall_ns, p, q, state, 0)
+
+
+class ApproximateFrameSync(Generic[T]):
+    """The approximate policy wired for (frame, RobotState) pairs, like the lab's node."""
+
+    FRAME, STATE = 0, 1
+
+    def __init__(self, config: SyncConfig, on_output: Callable[[SyncedFrame[T]], None],
+                 clock: ClockMapper | None = None) -> None:
+        self.config = config
+        self.clock = clock or ClockMapper(config.clock_window)
+        self._on_output = on_output
+        self.stats = SyncStats()
+        self._sync: ApproximateTimeSynchronizer[Any] = ApproximateTimeSynchronizer(
+            2, self._emit, queue_size=config.queue_size,
+            max_interval_ns=int(config.max_interval_ms * 1e6), age_penalty=config.age_penalty,
+            inter_message_lower_bounds_ns=(int(config.frame_lower_bound_ms * 1e6),
+                                           int(config.state_lower_bound_ms * 1e6)))
+        self._newest_state: RobotState | None = None
+
+    def add_state(self, state: RobotState, now_ns: int | None = None) -> None:
+        self._newest_state = state
+        t = state.stamp_wall_ns if self.config.time_source == "stamp" or now_ns is None else now_ns
+        self._sync.add(self.STATE, t, state)
+
+    def add_frame(self, frame: T, capture_remote_ns: int, arrival_ns: int) -> None:
+        self.stats.frames += 1
+        local = self.clock.to_local_ns(capture_remote_ns)
+        t = local if self.config.time_source == "stamp" else arrival_ns
+        self._sync.add(self.FRAME, t, (frame, local))
+
+    def poll(self, now_ns: int | None = None) -> None:
+        """Nothing to do: the policy publishes from :meth:`add_frame` / :meth:`add_state`."""
+
+    def pending(self) -> int:
+        return self._sync.queued()
+
+    def newest_state(self) -> RobotState | None:
+        return self._newest_state
+
+    def _emit(self, pair: tuple[Stamped[Any], ...]) -> None:
+        frame, local = pair[self.FRAME].item
+        state: RobotState = pair[self.STATE].item
+        self.stats.paired += 1
+        self._on_output(SyncedFrame(frame, local, pose_from_state(state)))
+
