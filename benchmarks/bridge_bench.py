@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bridge_bench.py                 # kinematic backend, 10 s
     .venv/bin/python benchmarks/bridge_bench.py --backend sim   # MuJoCo + 60 Hz camera
+    .venv/bin/python benchmarks/bridge_bench.py --rt-priority 80   # SCHED_FIFO motion loop
     .venv/bin/python benchmarks/bridge_bench.py --json out.json
 
 Starts ``tfm-workstation bridge`` as its own process on a free loopback port,
@@ -58,11 +59,49 @@ def pct(a: np.ndarray, q: float) -> float:
     return float(np.percentile(a, q)) if a.size else float("nan")
 
 
-def main(backend: str, seconds: float, warmup_s: float) -> dict[str, Any]:
+def loop_cost(backend_name: str, steps: int = 3000) -> dict[str, Any]:
+    """The work of one period, in this process, without Zenoh or sleeping (p50/p99 ms)."""
+    from protocol.messages import PushSpec
+    from workstation.bridge.backend import KinematicBackend
+    from workstation.bridge.limits import Limits
+    from workstation.bridge.motion import MotionGenerator
+    from workstation.bridge.process import Bridge, BridgeConfig
+    from workstation.bridge.sim_backend import SimBackend
+    from workstation.bridge.watchdog import CommandWatchdog
+
+    backend: Any = KinematicBackend() if backend_name == "kinematic" else SimBackend()
+    backend.connect()
+    mg = MotionGenerator(Limits(), CommandWatchdog("panda0", 1.0, 100.0), 1e-3)
+    mg.start_push(PushSpec("circular", 0.05, 60.0, 1, rise_m=0.02, roll_rad=0.3), 1)
+    build = Bridge(backend, BridgeConfig(), Limits(), ZenohSettings())._state  # state builder only
+    step_ms, render_ms = [], []
+    for k in range(steps):
+        t0 = time.perf_counter_ns()
+        p, q = backend.pose().as_arrays()
+        out = mg.step(q, k * 1_000_000)
+        build(k, k, k, p, q, out).encode()
+        backend.apply_twist(out.linear_m_s, out.angular_rad_s, 1e-3)
+        backend.step(1e-3)
+        step_ms.append((time.perf_counter_ns() - t0) / 1e6)
+        if backend_name == "sim" and k % 17 == 0:
+            t1 = time.perf_counter_ns()
+            backend.render()
+            render_ms.append((time.perf_counter_ns() - t1) / 1e6)
+    backend.disconnect()
+    steps_a = np.array(step_ms)
+    res: dict[str, Any] = {"period_ms": {"p50": pct(steps_a, 50), "p99": pct(steps_a, 99)}}
+    if render_ms:
+        res["render_ms"] = {"p50": pct(np.array(render_ms), 50), "p99": pct(np.array(render_ms), 99)}
+    return res
+
+
+def main(backend: str, seconds: float, warmup_s: float, rt_priority: int = 0) -> dict[str, Any]:
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     exe = [sys.executable, "-m", "workstation.cli", "bridge", "--backend", backend, "--connect", ep,
            "--listen", ep]
+    if rt_priority:
+        exe += ["--rt-priority", str(rt_priority)]
     bridge = subprocess.Popen(exe, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                               env=dict(os.environ, PYTHONUNBUFFERED="1"))
     arrivals: list[int] = []
@@ -106,13 +145,18 @@ def main(backend: str, seconds: float, warmup_s: float) -> dict[str, Any]:
     summary = next((line for line in out.decode().splitlines() if line.startswith("bridge ")), "")
     return {
         "backend": backend,
+        "rt_priority": rt_priority,
         "seconds": (t1 - t0) / 1e9,
         "received": int(arr.size),
+        # States received per second, and states *published* per second (seq span / time:
+        # what the loop held, whatever the subscriber lost).
         "rate_hz": arr.size / ((t1 - t0) / 1e9),
+        "published_rate_hz": float(sq[-1] - sq[0] + 1) / ((t1 - t0) / 1e9) if sq.size else 0.0,
         "lost": int(sq[-1] - sq[0] + 1 - sq.size) if sq.size else 0,
         "inter_arrival_ms": {"p50": pct(gaps, 50), "p99": pct(gaps, 99), "max": float(gaps.max())},
         "sleep_floor_lateness_ms": {"p50": pct(floor_late, 50), "p99": pct(floor_late, 99),
                                     "max": float(floor_late.max())},
+        "loop_cost": loop_cost(backend),
         "bridge_exit": bridge.returncode,
         "bridge_summary": summary,
     }
@@ -123,9 +167,10 @@ if __name__ == "__main__":
     ap.add_argument("--backend", choices=("kinematic", "sim"), default="kinematic")
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--warmup-s", type=float, default=1.0)
+    ap.add_argument("--rt-priority", type=int, default=0, help="pass --rt-priority N to the bridge")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args()
-    res = main(a.backend, a.seconds, a.warmup_s)
+    res = main(a.backend, a.seconds, a.warmup_s, a.rt_priority)
     print(json.dumps(res, indent=2))
     if a.json:
         a.json.write_text(json.dumps(res, indent=2))

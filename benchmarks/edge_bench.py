@@ -5,7 +5,8 @@
 For each path (Zenoh shared memory on, then off = the TCP path a Pi uses) it runs
 ``finger-edge run`` as its own process and measures, after a warm-up:
 
-- sustained publish rate (received frames over their publish-time span; goal >= 59.5 Hz),
+- sustained publish rate (received frames over their publish-time span; goal >= 59.5 Hz)
+  beside the rate the source captured at,
 - capture-to-receive latency, ``recv wall - capture_wall_ns`` on this one host (goal p99 < 5 ms),
 - frames lost (seq gaps) and the agent's own drop counter,
 - the agent's CPU per frame and in cores, and its peak resident memory (psutil),
@@ -147,6 +148,9 @@ def run_one(shared_memory: bool, duration_s: float, warmup_s: float, encoding: s
         "encoding": encoding,
         "frames": len(rows),
         "rate_hz": (len(rows) - 1) / span_s if len(rows) > 1 else 0.0,
+        # What the source delivered: below fps only when this host starved the capture thread
+        # for more than two frame periods (the synthetic source then skips grid ticks, as a sensor would).
+        "captured_hz": (status1.frames_captured - status0.frames_captured) / (t1 - t0),
         "latency_ms": _pct([(r[0] - r[1]) / 1e6 for r in rows]),
         "publish_to_receive_ms": _pct([(r[0] - r[2]) / 1e6 for r in rows]),
         "lost_on_wire": lost,
@@ -179,7 +183,8 @@ def main() -> int:
                     args.fps)
         results.append(r)
         lat, floor = r["latency_ms"], r["sleep_floor_late_ms"]
-        print(f"{r['path']:>3} {r['encoding']}: {r['rate_hz']:.2f} Hz over {r['frames']} frames, latency p50 "
+        print(f"{r['path']:>3} {r['encoding']}: {r['rate_hz']:.2f} Hz received over {r['frames']} frames "
+              f"(captured {r['captured_hz']:.2f} Hz), latency p50 "
               f"{lat['p50']:.2f} ms p99 {lat['p99']:.2f} ms (sleep floor p50 {floor['p50']:.2f} p99 "
               f"{floor['p99']:.2f} ms), lost {r['lost_on_wire']}, dropped {r['agent_drops']}, "
               f"{r['payload_kb_mean']:.0f} KB, encode {r['encode_ms_mean']:.2f} ms, CPU "

@@ -96,7 +96,9 @@ class FingerAgent:
 
     @property
     def bad_messages(self) -> int:
-        return self.bad_led_commands + sum(s.stats.bad for s in self._services)
+        """Undecodable payloads, LED commands for another finger, and requests a handler refused
+        (an empty clock probe)."""
+        return self.bad_led_commands + sum(s.stats.bad + s.stats.callback_errors for s in self._services)
 
     def _on_led(self, cmd: LedCommand) -> None:
         if cmd.finger_id != self.finger_id:

@@ -134,6 +134,9 @@ class ImageBoot(BootPartition):
 
     def __init__(self, image: Path) -> None:
         _mtools()
+        if image.is_block_device():
+            raise FlashError(f"--image {image} is a device: give an image file, or mount the card's boot "
+                             "partition and use --boot-dir")
         if not image.is_file():
             raise FlashError(f"--image {image}: no such file")
         if not os.access(image, os.W_OK):

@@ -95,6 +95,8 @@ class WallClockMapper:
     of the wall clock shows up within one refresh.
     """
 
+    MAX_BRACKET_NS = 1_000_000
+
     def __init__(self, refresh_ms: int = 1000, tries: int = 5) -> None:
         self._refresh_ns = refresh_ms * 1_000_000
         self._tries = tries
@@ -115,8 +117,10 @@ class WallClockMapper:
             if best is None or candidate[0] < best[0]:
                 best = candidate
         assert best is not None
-        self.offset_ns = best[1]
         self._last_mono = now
+        # Every try straddled a preemption: keep the old offset rather than a skewed one.
+        if best[0] < self.MAX_BRACKET_NS or force:
+            self.offset_ns = best[1]
         return self.offset_ns
 
     def to_wall_ns(self, mono_ns: int) -> int:

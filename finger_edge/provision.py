@@ -340,8 +340,9 @@ def user_data(opts: FlashOptions, wheel_name: str) -> str:
     chrony = (f"# Written by finger-edge flash: the workstation is the time source, so frame stamps of\n"
               f"# every finger share its clock.\n"
               f"server {opts.ntp_host} iburst prefer minpoll 4 maxpoll 6\n"
-              f"# Step the clock at boot however far off it is (a Pi has no RTC battery by default).\n"
-              f"makestep 0.1 -1\n")
+              f"# Step the clock in the first updates after boot (a Pi has no RTC battery by default),\n"
+              f"# slew it afterwards so frame stamps never jump while streaming.\n"
+              f"makestep 0.1 3\n")
     doc: dict[str, Any] = {
         "hostname": opts.hostname,
         "manage_etc_hosts": True,
@@ -450,14 +451,20 @@ def provision(boot: BootPartition, opts: FlashOptions, wheel: Path, extra_wheels
 
 
 def build_wheel(repo: Path, out_dir: Path) -> Path:
-    """``pip wheel --no-deps`` of this repository (no build isolation: works offline)."""
+    """``pip wheel --no-deps`` of this repository.
+
+    First without build isolation (offline, with the venv's setuptools), then, if that
+    setuptools is too old, with isolation (which fetches setuptools from the index).
+    """
     import subprocess
     import sys
 
     if not (repo / "pyproject.toml").is_file():
         raise FlashError(f"{repo} has no pyproject.toml: give --wheel FILE")
-    proc = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation",
-                           "--quiet", "-w", str(out_dir), str(repo)], capture_output=True, timeout=600)
+    base = [sys.executable, "-m", "pip", "wheel", "--no-deps", "--quiet", "-w", str(out_dir), str(repo)]
+    proc = subprocess.run([*base, "--no-build-isolation"], capture_output=True, timeout=600)
+    if proc.returncode != 0:
+        proc = subprocess.run(base, capture_output=True, timeout=600)
     wheels = sorted(out_dir.glob("*.whl"))
     if proc.returncode != 0 or not wheels:
         raise FlashError(f"building the agent wheel failed: {proc.stderr.decode(errors='replace')[-2000:]}")

@@ -34,6 +34,29 @@ from workstation.bridge.limits import Limits
 from workstation.bridge.process import Bridge, BridgeConfig, BridgeReport
 
 
+class GuardedPublisher:
+    """A publisher that Zenoh callbacks may use until it is closed (callbacks can outlive
+    their subscriber's undeclare by a moment; a put racing undeclare would raise)."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self._pub = MessagePublisher(session, key, control=True)
+        self._lock = threading.Lock()
+        self._closed = False
+
+    def put(self, msg: Any) -> None:
+        with self._lock:
+            if not self._closed:
+                self._pub.put(msg)
+
+    def __enter__(self) -> GuardedPublisher:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        with self._lock:
+            self._closed = True
+            self._pub.close()
+
+
 @dataclass
 class Running:
     bridge: Bridge
@@ -98,7 +121,7 @@ def test_state_stream_decodes_at_1khz_with_liveliness() -> None:
     # the loop and this subscriber shares a GIL with the bridge on a loaded 2-core machine, so
     # only most of them are required here; benchmarks/bridge_bench.py measures the loss.
     assert len(states) >= 0.5 * (seqs[-1] - seqs[0] + 1)
-    assert seqs[-1] == run.report.steps - 1
+    assert seqs[-1] == run.report.steps  # the final state, sent reliably after the last step
     assert np.all(np.diff(seqs) >= 1)
     # The bridge clock is 1 kHz: consecutive states are 1 ms apart on the sim clock, except
     # where a stalled machine made the realtime clock jump forward (counted).
@@ -170,7 +193,7 @@ def test_lockstep_pairs_each_frame_with_its_command_and_applies_the_delay() -> N
     cfg = BridgeConfig(clock="lockstep", lockstep_timeout_ms=2000.0)
     with running_bridge(cfg, camera=True) as run:
         answered: list[int] = []
-        with MessagePublisher(run.session, keys.robot_cmd("panda0"), control=True) as pub:
+        with GuardedPublisher(run.session, keys.robot_cmd("panda0")) as pub:
 
             def answer(msg: Any) -> None:
                 frame: SimCameraFrame = msg
@@ -196,6 +219,9 @@ def test_lockstep_pairs_each_frame_with_its_command_and_applies_the_delay() -> N
     assert first == reply.start_wall_ns  # the reply said when the push would start, exactly
     moving = [s for s in states if s.yaw_rate_rad_s != 0.0]
     assert moving[0].stamp_wall_ns - first == 7_000_000
+    # In lockstep the state stream blocks rather than drops: every state of the push arrived.
+    seqs = [s.seq for s in states]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
     assert push_frames[0].in_contact is False and push_frames[0].contact_s is None
 
 
@@ -235,6 +261,7 @@ def test_sigterm_brings_the_robot_to_a_smooth_stop_and_exits_0() -> None:
             wait_until(lambda: bool(np.linalg.norm(states[-1].linear_velocity_m_s) > 0.05), 10.0, "moving")
             proc.send_signal(signal.SIGTERM)
             out, _ = proc.communicate(timeout=30.0)
+            wait_until(lambda: states[-1].push_phase == "done", 5.0, "the final state")
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -243,6 +270,7 @@ def test_sigterm_brings_the_robot_to_a_smooth_stop_and_exits_0() -> None:
     assert b"stopped at rest: True" in out
     tail = [s for s in states if s.push_phase in ("stopping", "done")]
     assert tail and tail[0].push_phase == "stopping" and tail[-1].push_phase == "done"
+    assert states[-1].push_phase == "done"  # the final state (sent reliably) says so
     v = np.array([s.linear_velocity_m_s for s in tail])
     assert np.linalg.norm(v[0]) > 0.02 and not np.any(v[-1])
     seq = np.array([s.seq for s in tail])
@@ -252,3 +280,18 @@ def test_sigterm_brings_the_robot_to_a_smooth_stop_and_exits_0() -> None:
     # Smooth: the speed never goes up again while stopping.
     speed = np.linalg.norm(v, axis=1)
     assert np.all(np.diff(speed)[ok] <= 1e-12)
+
+
+def test_bad_config_and_flags_are_refused_with_the_reason(tmp_path: Any, capsys: Any) -> None:
+    from workstation.cli import main
+
+    bad = tmp_path / "bridge.toml"
+    bad.write_text("[limits]\nlinear_velocity_m_s = 5.0\n")
+    assert main(["bridge", "--backend", "kinematic", "--config", str(bad)]) == 2
+    assert "linear_velocity_m_s" in capsys.readouterr().err
+    bad.write_text("[bridge]\nclok = 'lockstep'\n")
+    assert main(["bridge", "--backend", "kinematic", "--config", str(bad)]) == 2
+    assert "unknown key" in capsys.readouterr().err
+    assert main(["bridge", "--backend", "franky"]) == 2
+    assert "fci" in capsys.readouterr().err
+    assert main(["bridge", "--backend", "kinematic", "--clock", "lockstep", "--duration-s", "-1"]) == 2

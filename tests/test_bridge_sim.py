@@ -8,10 +8,8 @@ from typing import Any
 import numpy as np
 
 from protocol import keys
-from protocol.images import frame_image  # noqa: F401 - the edge agent decodes frames with it
 from protocol.messages import PushReply, PushRequest, PushSpec, RobotState, SimCameraFrame, YawCommand
 from protocol.transport import (
-    MessagePublisher,
     Subscription,
     ZenohSettings,
     loopback_settings,
@@ -19,6 +17,7 @@ from protocol.transport import (
     query,
 )
 from tests.conftest import free_port
+from tests.test_bridge import GuardedPublisher
 from tests.waiting import wait_until
 from workstation.bridge.limits import Limits
 from workstation.bridge.process import Bridge, BridgeConfig, BridgeReport
@@ -41,7 +40,7 @@ def run_lockstep_push(seed: int, gain: float) -> tuple[list[SimCameraFrame], lis
     try:
         client = ZenohSettings(listen=("tcp/127.0.0.1:0",), connect=(f"tcp/127.0.0.1:{port}",))
         with open_session(client) as session, \
-                MessagePublisher(session, keys.robot_cmd("panda0"), control=True) as pub:
+                GuardedPublisher(session, keys.robot_cmd("panda0")) as pub:
             s_ref: list[float] = []
 
             def answer(msg: Any) -> None:
@@ -100,3 +99,18 @@ def test_lockstep_sim_push_pairs_frames_and_is_reproducible() -> None:
     assert n >= 60
     assert truth_a[:n] == truth_b[:n]
     assert frames_a[n // 2].data == frames_b[n // 2].data
+
+
+def test_the_command_runs_the_sim_scene_from_its_flags(capsys: Any) -> None:
+    from workstation.cli import main
+
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    rc = main(["bridge", "--backend", "sim", "--scene", "cluster", "--zone", "2", "--seed", "1",
+               "--duration-s", "0.3", "--connect", ep, "--listen", ep])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "bridge sim: " in out and "stopped at rest: True" in out
+    # 0.3 s of sim time (the stop begins in the step at 0.3 s) at 60 Hz from t = 0:
+    # frames at k/60 s for k = 0..18.
+    assert "301 steps" in out and " 19 frames" in out

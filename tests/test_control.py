@@ -13,7 +13,7 @@ from protocol.settings import ConfigError
 from workstation.control.config import ContactConfig, ControllerConfig, load_control_config
 from workstation.control.contact import ContactTracker, displacement_score
 from workstation.control.controllers import DFPC, PD, ControlInput, OpenLoop, stem_shift_sign
-from workstation.control.loop import ControlLoop, FrameInput, PredictionRequest, SHatPrediction
+from workstation.control.loop import ControlLoop, FrameInput, ModelSHat, PredictionRequest, SHatPrediction
 from workstation.geometry import quat_from_axis_angle
 
 WIDE = dict(max_rate_rad_s=100.0, max_accel_rad_s2=1e6)  # limits out of the way of the law
@@ -218,3 +218,28 @@ def test_loop_never_acts_on_a_stale_frame() -> None:
 def test_dfpc_needs_a_predictor() -> None:
     with pytest.raises(ValueError, match="s_hat predictor"):
         run_loop("dfpc", [None] * 3, oracle=False)
+
+
+def test_model_s_hat_runs_the_tfm_then_the_clm() -> None:
+    import torch
+
+    from workstation.inference import EagerPredictor
+    from workstation.models.folder import random_bundle
+    from workstation.models.tfm import TFMConfig
+
+    torch.set_num_threads(1)
+    bundle = random_bundle(seed=2, tfm_config=TFMConfig(enc_channels=(8, 16), dec_channels=8))
+    predictor = EagerPredictor(bundle, threads=1)
+    rng = np.random.default_rng(0)
+    request = PredictionRequest(frames=rng.random((5, 3, 64, 64), dtype=np.float32),
+                                poses=rng.uniform(-1, 1, (15, 6)),
+                                reference=np.zeros((3, 64, 64), np.float32),
+                                state=None, frame_period_s=1 / 60, capture_ns=0)
+
+    out = ModelSHat(predictor, bundle.scaler)(request)
+    assert out.s_hat.shape == (10,) and np.all((out.s_hat >= 0) & (out.s_hat <= 1))
+    assert out.frames is not None and out.frames.shape == (10, 3, 64, 64)
+    # the fused step agrees with rollout-then-locate
+    frames = predictor.predict(request.frames, bundle.scaler.transform(request.poses))
+    np.testing.assert_allclose(out.frames, frames, atol=1e-6)
+    np.testing.assert_allclose(out.s_hat, predictor.locate(frames, request.reference), atol=1e-6)

@@ -11,8 +11,8 @@ import psutil
 import pytest
 
 from tests.conftest import free_port
-from workstation.demo.demo import DemoConfig, run_demo
 from tests.waiting import wait_until
+from workstation.demo.demo import DemoConfig, run_demo
 from workstation.demo.processes import ProcessSet
 
 

@@ -45,27 +45,50 @@ EDGE = [sys.executable, "-m", "finger_edge.cli"]
 
 
 class Collector:
+    """Keeps every payload as it arrived; decoding waits until the end so that a slow
+    callback never backs up Zenoh's receive path (which would make the sender drop)."""
+
     def __init__(self) -> None:
-        self.frames: list[TactileFrame] = []
-        self.undecodable = 0
+        self.payloads: list[bytes] = []
         self.lock = threading.Lock()
 
     def __call__(self, sample: zenoh.Sample) -> None:
-        try:
-            msg = decode(bytes(sample.payload.to_bytes()))
-            frame_image(msg)  # every frame must decode to pixels
-        except Exception:
-            self.undecodable += 1
-            return
+        data = bytes(sample.payload.to_bytes())
         with self.lock:
-            self.frames.append(msg)
+            self.payloads.append(data)
 
     def count(self) -> int:
         with self.lock:
-            return len(self.frames)
+            return len(self.payloads)
+
+    def frames(self) -> list[TactileFrame]:
+        out = []
+        for data in self.payloads:
+            msg = decode(data)
+            assert isinstance(msg, TactileFrame)
+            frame_image(msg)  # every frame must decode to pixels
+            out.append(msg)
+        return out
 
 
-World = tuple[zenoh.Session, subprocess.Popen[bytes], socket.socket, int]
+class NotifyListener(threading.Thread):
+    """Reads the agent's $NOTIFY_SOCKET all the time, as systemd does (its queue holds 10)."""
+
+    def __init__(self, sock: socket.socket) -> None:
+        super().__init__(daemon=True)
+        self.sock = sock
+        self.notes: list[str] = []
+        self.done = threading.Event()
+
+    def run(self) -> None:
+        while not self.done.is_set():
+            try:
+                self.notes.extend(self.sock.recv(4096).decode().split("\n"))
+            except (TimeoutError, OSError):
+                continue
+
+
+World = tuple[zenoh.Session, subprocess.Popen[bytes], NotifyListener, int]
 
 
 @pytest.fixture
@@ -78,9 +101,9 @@ def agent_world(tmp_path: Path) -> Iterator[World]:
     notify.settimeout(0.05)
     config = tmp_path / "agent.toml"
     # DESIGN.md: under CPU load DROP loses messages unless the queue waits a little before
-    # dropping; this VM is shared and loaded, so wait up to 50 ms (the ring holds 500 ms).
+    # dropping; this VM is shared and loaded, so wait up to 100 ms (the ring holds 500 ms).
     config.write_text('[zenoh]\nextra_json5 = { "transport/link/tx/queue/congestion_control/drop/'
-                      'wait_before_drop" = 50000 }\n')
+                      'wait_before_drop" = 100000 }\n')
     with open_session(ZenohSettings(listen=(ep,), connect=())) as session:
         env = dict(os.environ, NOTIFY_SOCKET=str(notify_path), WATCHDOG_USEC="400000", PYTHONUNBUFFERED="1")
         env.pop("WATCHDOG_PID", None)
@@ -92,25 +115,18 @@ def agent_world(tmp_path: Path) -> Iterator[World]:
              "--ring-frames", "30", "--led-pin", "17", "--led-factory", "mock",
              "--connect", ep, "--listen", "tcp/127.0.0.1:0", "--config", str(config)],
             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        listener = NotifyListener(notify)
+        listener.start()
         try:
-            yield session, proc, notify, port
+            yield session, proc, listener, port
         finally:
             if proc.poll() is None:
                 proc.kill()
             out = proc.communicate(timeout=10)[0].decode(errors="replace")
             print(out)
+            listener.done.set()
+            listener.join(5.0)
             notify.close()
-
-
-def _notifications(sock: socket.socket) -> list[str]:
-    """What is queued on the notify socket now (the agent drops pings rather than block on it)."""
-    out: list[str] = []
-    for _ in range(10_000):
-        try:
-            out.extend(sock.recv(4096).decode().split("\n"))
-        except TimeoutError:
-            break
-    return out
 
 
 def test_agent_streams_serves_and_stops_cleanly(agent_world: World) -> None:
@@ -121,11 +137,12 @@ def test_agent_streams_serves_and_stops_cleanly(agent_world: World) -> None:
         wait_until(lambda: alive_keys(session, keys.ALL_FINGER_ALIVE, 0.5) == [keys.finger_alive(FID)],
                    30.0, "the agent's liveliness token")
         wait_until(lambda: collector.count() >= 60, 20.0, "the first second of frames")
-        notes = _notifications(notify)
-        assert "READY=1" in notes and "WATCHDOG=1" in notes
-        assert any(n.startswith("STATUS=streaming 320x240@60 jpeg") for n in notes)
+        wait_until(lambda: "READY=1" in notify.notes and "WATCHDOG=1" in notify.notes, 5.0,
+                   "READY=1 and a watchdog ping")
+        assert any(n.startswith("STATUS=streaming 320x240@60 jpeg") for n in notify.notes)
 
-        # Bad input: undecodable LED payload, a LedCommand for another finger, an undecodable query.
+        # Bad input: an undecodable LED payload, a LedCommand for another finger, an undecodable
+        # status query and a clock query without its probe.
         with MessagePublisher(session, keys.finger_led(FID), control=True) as led:
             led.put_raw(b"\x93not a message")
             led.put(LedCommand("otherfinger", 1, wall_ns(), False))
@@ -136,6 +153,8 @@ def test_agent_streams_serves_and_stops_cleanly(agent_world: World) -> None:
                       session.get(keys.finger_status(FID), payload=b"\xc1garbage", timeout=2.0)
                       if r.err is not None]
             assert errors and "bad request" in errors[0]
+            empty_probe = query(session, keys.finger_clock(FID), None, timeout_s=2.0)
+            assert not empty_probe.replies and "ClockProbe" in empty_probe.errors[0]
 
             def status() -> FingerStatus:
                 replies = query(session, keys.finger_status(FID), StatusQuery(wall_ns()),
@@ -145,9 +164,9 @@ def test_agent_streams_serves_and_stops_cleanly(agent_world: World) -> None:
 
             def counted() -> bool:
                 s = status()
-                return s.bad_messages == 3 and not s.led_on
+                return s.bad_messages == 4 and not s.led_on
 
-            wait_until(counted, 5.0, "3 bad messages counted and the LED switched off", poll_s=0.1)
+            wait_until(counted, 5.0, "4 bad messages counted and the LED switched off", poll_s=0.1)
         before = collector.count()
         wait_until(lambda: collector.count() >= before + 60, 10.0, "frames after the bad messages")
         s = status()
@@ -175,8 +194,7 @@ def test_agent_streams_serves_and_stops_cleanly(agent_world: World) -> None:
     finally:
         sub.undeclare()
 
-    frames = collector.frames
-    assert collector.undecodable == 0
+    frames = collector.frames()
     seqs = [f.seq for f in frames]
     missing = sorted(set(range(seqs[0], seqs[-1] + 1)) - set(seqs))
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), f"seq gaps: {missing} of {len(seqs)}"
@@ -189,4 +207,4 @@ def test_agent_streams_serves_and_stops_cleanly(agent_world: World) -> None:
     assert max(offsets) - min(offsets) < 5_000_000  # one wall-monotonic mapping, refreshed, no jumps
     assert all(f.publish_wall_ns >= f.capture_wall_ns for f in frames)
 
-    assert "STOPPING=1" in _notifications(notify)
+    wait_until(lambda: "STOPPING=1" in notify.notes, 5.0, "STOPPING=1")

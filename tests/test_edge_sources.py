@@ -85,8 +85,10 @@ def test_synthetic_is_deterministic_and_looks_like_a_membrane() -> None:
     with SyntheticCamera(160, 120, 60.0, seed=1) as cam:
         frames = _read_n(cam, 3)
     assert np.array_equal(frames[2].image, synthetic_image(160, 120, 2, 60.0, seed=1))
-    assert [b.capture_mono_ns - a.capture_mono_ns for a, b in itertools.pairwise(frames)] == \
-        [round(1e9 / 60)] * 2
+    # Stamps sit on the 1/60 s grid (a stall of this shared VM may skip a tick, never shift one).
+    period = round(1e9 / 60)
+    assert all(d > 0 and d % period == 0
+               for d in (b.capture_mono_ns - a.capture_mono_ns for a, b in itertools.pairwise(frames)))
 
 
 # --- pipeline pieces --------------------------------------------------------------------------
@@ -133,7 +135,16 @@ def test_fifo_handoff_keeps_order_and_waits_for_room() -> None:
 
 def test_wall_clock_mapper_tracks_the_wall_clock() -> None:
     mapper = WallClockMapper(refresh_ms=10)
-    mono, wall = time.monotonic_ns(), time.time_ns()
+
+    def tight_pair() -> tuple[int, int]:
+        """(monotonic, wall) read back to back without a scheduler stall in between."""
+        for _ in range(1000):
+            m1, w, m2 = time.monotonic_ns(), time.time_ns(), time.monotonic_ns()
+            if m2 - m1 < 200_000:
+                return m1, w
+        raise AssertionError("never got two clock readings within 0.2 ms")
+
+    mono, wall = tight_pair()
     assert abs(mapper.to_wall_ns(mono) - wall) < 2_000_000
     mapper.offset_ns += 10**9  # a stale offset is replaced on the next refresh
     wait_until(lambda: abs(mapper.to_wall_ns(time.monotonic_ns()) - time.time_ns()) < 2_000_000, 2.0,
@@ -159,7 +170,7 @@ def test_encoder_crops_resizes_and_encodes() -> None:
 def test_sim_source_turns_every_render_into_one_frame_in_order(
         session_pair: tuple[zenoh.Session, zenoh.Session]) -> None:
     bridge, finger = session_pair
-    cfg = load_edge_config(None, {"camera": {"source": "sim", "width": 64, "height": 48},
+    cfg = load_edge_config(None, {"camera": {"source": "sim", "width": 640, "height": 480},
                                   "agent": {"finger_id": "simf", "encoding": "bgr8"}})
     agent = FingerAgent(cfg, finger)
     assert agent.handoff.latest is False  # sim is lossless
@@ -195,6 +206,7 @@ def test_sim_source_turns_every_render_into_one_frame_in_order(
     assert [f.capture_wall_ns for f in got] == [r.stamp_wall_ns for r in renders]
     assert all(int(frame_image(f)[0, 0, 0]) == i for i, f in enumerate(got))
     assert agent.status().drops == 0
+    assert agent.status().camera_mode == "64x48@60 bgr8"  # the render size, not the declared one
 
 
 # --- replay and opencv -----------------------------------------------------------------------
@@ -314,19 +326,16 @@ def test_picamera2_controls_and_stamps(monkeypatch: pytest.MonkeyPatch) -> None:
         def close(self) -> None:
             seen["closed"] = True
 
-        def capture_request(self, wait: bool = True) -> int:
-            return self.n
-
-        def wait(self, job: int, timeout: float) -> Request:
+        def capture_request(self) -> Request:
             self.n += 1
-            return Request(job)
+            return Request(self.n - 1)
 
     monkeypatch.setitem(sys.modules, "picamera2", types.SimpleNamespace(Picamera2=FakePicamera2))
     cam = Picamera2Camera(64, 48, 60.0, exposure_us=8000)
     with cam:
         a, b = cam.read(), cam.read()
     assert cam.model == "imx708" and seen["closed"] and seen["released"] == 2
-    assert seen["config"]["main"] == {"size": (64, 48), "format": "BGR888"}
+    assert seen["config"]["main"] == {"size": (64, 48), "format": "RGB888"}  # B, G, R bytes in picamera2
     assert seen["config"]["controls"]["FrameDurationLimits"] == (16667, 16667)
     assert a is not None and b is not None and a.image.shape == (48, 64, 3)
     assert (a.capture_mono_ns, a.capture_wall_ns) == (1_000_000, None)  # no FrameWallClock: mapped later
@@ -480,3 +489,14 @@ def test_watchdog_pings_stop_when_the_camera_hangs(
             agent.stop()
             cam.release.set()
             runner.join(10.0)
+
+
+def test_cpu_temperature_from_sysfs(tmp_path: Path) -> None:
+    from finger_edge.agent import cpu_temp_c
+
+    zone = tmp_path / "temp"
+    zone.write_text("48312\n")  # millidegrees, as /sys/class/thermal/thermal_zone0/temp has it
+    assert cpu_temp_c(zone) == pytest.approx(48.312)
+    zone.write_text("garbage\n")
+    assert cpu_temp_c(zone) is None
+    assert cpu_temp_c(tmp_path / "absent") is None

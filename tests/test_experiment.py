@@ -20,9 +20,9 @@ from workstation.experiment.tables import render_tables
 # A short push keeps each trial to about a second of CPU; contact still comes mid-push.
 SHORT = """
 [experiment]
-linear_duration_s = 1.2
-circular_duration_s = 1.2
-settle_s = 0.15
+linear_duration_s = 1.0
+circular_duration_s = 1.0
+settle_s = 0.1
 """
 
 
@@ -36,7 +36,8 @@ def tiny_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
     torch.set_num_threads(1)
     torch.manual_seed(0)
-    tfm = TFM(TFMConfig(enc_channels=(4, 8), dec_channels=4)).eval()
+    # context 2, horizon 3: a fifth of the full model's rollout, same code path
+    tfm = TFM(TFMConfig(context=2, horizon=3, enc_channels=(4, 8), dec_channels=4)).eval()
     clm = CLM(CLMConfig(conv_channels=(4, 4), hidden=(8, 4))).eval()
     scaler = PoseScaler.fit(np.array([[-0.1, -0.1, 0.2, -3.2, -0.6, -0.6], [0.1, 0.1, 0.4, 3.2, 0.6, 0.6]]))
     return save_model_folder(tmp_path_factory.mktemp("model") / "tiny", tfm=tfm, clm=clm, scaler=scaler)
@@ -50,11 +51,12 @@ def short_config(tmp_path: Path) -> Path:
 
 
 def experiment(args: list[str]) -> int:
-    return cli(["experiment", "--no-progress", *args])
+    return cli(["experiment", "--no-progress", "--threads", "1", *args])
 
 
 @pytest.mark.slow
-def test_one_trial_per_controller_runs_to_the_end(tmp_path: Path, tiny_model: Path, short_config: Path) -> None:
+def test_one_trial_per_controller_runs_to_the_end(tmp_path: Path, tiny_model: Path,
+                                                  short_config: Path) -> None:
     out = tmp_path / "exp.json"
     rc = experiment(["--controllers", "open-loop,pd,dfpc,dfpc-oracle", "--trajectories", "linear",
                      "--scenes", "single", "--zones", "2", "--repeats", "1", "--seed", "3",
@@ -118,6 +120,7 @@ def test_every_controller_meets_the_same_scenes() -> None:
 def test_oracle_predicts_what_the_world_then_does() -> None:
     """Rolled forward over the reference with no correction, the oracle's future s is the s the
     uncorrected world then has at those frame instants; the world is left as it was."""
+    from protocol.messages import PushSpec
     from workstation.bridge.limits import Limits
     from workstation.bridge.motion import MotionGenerator
     from workstation.bridge.watchdog import CommandWatchdog
@@ -125,8 +128,6 @@ def test_oracle_predicts_what_the_world_then_does() -> None:
     from workstation.experiment.runner import EPOCH_WALL_NS
     from workstation.sim.scene import SceneConfig
     from workstation.sim.world import SimWorld
-
-    from protocol.messages import PushSpec
 
     world = SimWorld(SceneConfig(scene="single", zone=3, seed=4), timestep_s=0.001)
     limits = Limits()
@@ -162,7 +163,8 @@ def test_oracle_predicts_what_the_world_then_does() -> None:
 
 def _result(controller: str, zone: int, max_disp: float, slips: int) -> TrialResult:
     spec = TrialSpec(controller, "linear", "single", zone, 0, 1, 1)
-    m = TrialMetrics(True, 0.5, 0.5, max_disp, slips, 0.1, 0.0 if controller == "open-loop" else 0.4, False, 50)
+    action = 0.0 if controller == "open-loop" else 0.4
+    m = TrialMetrics(True, 0.5, 0.5, max_disp, slips, 0.1, action, False, 50)
     return TrialResult(spec, m, [0.0], [0.5], [0.0], latency_ms=0.0 if controller == "open-loop" else 18.5)
 
 

@@ -279,6 +279,9 @@ def test_unit_file_verifies_with_systemd(tmp_path: Path) -> None:
     for setting in ("NoNewPrivileges=yes", "ProtectSystem=strict", "StateDirectory=finger-edge",
                     "SupplementaryGroups=video gpio", "User=finger-edge"):
         assert setting in unit
+    # Camera and GPIO are devices: nothing may close the device cgroup.
+    directives = [ln.split("=")[0] for ln in unit.splitlines() if ln and not ln.startswith("#")]
+    assert not {"PrivateDevices", "ProtectClock", "DeviceAllow", "DevicePolicy"} & set(directives)
     # The venv exists only on a Pi: point ExecStart at a stand-in executable so that verify
     # checks everything else (sections, directives, values).
     exe = tmp_path / "finger-edge"

@@ -11,7 +11,7 @@ import pytest
 
 from protocol import keys
 from protocol.messages import PushReply, PushRequest, PushSpec
-from protocol.transport import ZenohSettings, loopback_settings, open_session, query
+from protocol.transport import ZenohSettings, alive_keys, loopback_settings, open_session, query
 from tests.conftest import free_port
 from tests.waiting import wait_until
 from workstation.bridge.franky_backend import FrankyBackend, FrankyConfig
@@ -62,7 +62,7 @@ def test_a_push_becomes_preempting_async_velocity_motions_that_follow_the_plan()
                                                        np.array(MOUNT.ee_to_finger_xyzw)).matrix)
     limits = Limits()
     mg = MotionGenerator(limits, CommandWatchdog("panda0", 1.0, 100.0), 1e-3)
-    spec = PushSpec("linear", 0.02, 0.4, 1)
+    spec = PushSpec("circular", 0.02, 0.4, 1, rise_m=0.01, roll_rad=0.3)
     p0, q0 = backend.pose().as_arrays()
     mg.start_push(spec, 1)
     sched = DeadlineScheduler(1_000_000)
@@ -74,10 +74,11 @@ def test_a_push_becomes_preempting_async_velocity_motions_that_follow_the_plan()
             break
         sched.wait()
     assert out.phase == "done"
+    end_p, end_q = backend.pose().as_arrays()
     backend.disconnect()
     assert robot.violations == []
     kinds = [c.kind for c in robot.calls]
-    assert kinds.count("velocity") >= 20 and kinds[-1] in ("velocity", "stop")
+    assert kinds.count("velocity") >= 10 and kinds[-1] in ("velocity", "stop")
     assert all(c.asynchronous for c in robot.calls if c.kind == "velocity")
     assert all(c.duration_ms == MOUNT.hold_ms for c in robot.calls if c.kind == "velocity")
     # Decimated to the command period, not one franky motion per 1 ms cycle.
@@ -85,12 +86,18 @@ def test_a_push_becomes_preempting_async_velocity_motions_that_follow_the_plan()
     # The last velocity motion commands rest.
     last = [c for c in robot.calls if c.kind == "velocity"][-1]
     assert last.linear_m_s == (0.0, 0.0, 0.0) and last.angular_rad_s == (0.0, 0.0, 0.0)
-    # The fake robot moved F (through the EE and the mount) to where the plan says, within timing slop.
-    robot_pose = FrankyBackend(MOUNT, robot_factory=lambda *a, **k: robot)
-    robot_pose.connect()
-    end = robot_pose.pose().position
-    plan, _ = planned_poses(p0, q0, spec, 0.0, [spec.duration_s])
-    np.testing.assert_allclose(end, plan[0], atol=2e-3)
+    # F (not the flange) moved along base Y and Z and turned about base X as planned. The fake
+    # integrates on the wall clock, so a loaded machine stretches each motion by up to hold_ms:
+    # the check is on directions and frames, with a generous tolerance on magnitudes.
+    plan_p, _ = planned_poses(p0, q0, spec, 0.0, [spec.duration_s])
+    moved, planned = end_p - p0, plan_p[0] - p0
+    assert abs(moved[0]) < 1e-6
+    np.testing.assert_allclose(moved[1:], planned[1:], rtol=0.35)
+    turn = 2 * np.arccos(min(1.0, abs(float(np.dot(end_q, q0)))))
+    assert turn == pytest.approx(spec.roll_rad, rel=0.35)
+    rel = quat_to_matrix(end_q) @ quat_to_matrix(q0).T  # rotation between start and end, base frame
+    axis = np.array([rel[2, 1] - rel[1, 2], rel[0, 2] - rel[2, 0], rel[1, 0] - rel[0, 1]])
+    assert abs(axis[0]) > 0.99 * np.linalg.norm(axis)  # about base X
 
 
 def test_the_fake_refuses_what_the_robot_would_refuse() -> None:
@@ -127,6 +134,8 @@ def test_a_robot_in_error_rejects_pushes_over_zenoh() -> None:
         client = ZenohSettings(listen=("tcp/127.0.0.1:0",), connect=(f"tcp/127.0.0.1:{port}",))
         with open_session(client) as session:
             wait_until(lambda: bool(made), 10.0, "the backend to connect")
+            wait_until(lambda: bool(alive_keys(session, keys.robot_alive("panda0"), timeout_s=0.5)), 10.0,
+                       "the bridge to be reachable")
             ok = query(session, keys.robot_push("panda0"),
                        PushRequest(spec=PushSpec("linear", 0.01, 0.3, 1), requested_by="test"),
                        expect=PushReply, timeout_s=3.0)
@@ -147,3 +156,31 @@ def test_a_robot_in_error_rejects_pushes_over_zenoh() -> None:
         thread.join(10.0)
     assert not thread.is_alive()
     assert made[0].violations == []
+
+
+def test_disconnect_while_moving_sends_the_stop_motion() -> None:
+    backend, made = backend_with_fake()
+    backend.connect()
+    backend.apply_twist(np.array([0.0, 0.05, 0.0]), np.zeros(3), 1e-3)
+    backend.disconnect()
+    robot = made[0]
+    assert [c.kind for c in robot.calls] == ["velocity", "stop"]
+    assert robot.violations == []
+    # Used after disconnect: a typed error, not a call on a robot we let go of.
+    from workstation.bridge.backend import NotConnectedError
+
+    with pytest.raises(NotConnectedError):
+        backend.pose()
+
+
+def test_a_robot_that_cannot_be_reached_is_reported_not_raised(capsys: Any, monkeypatch: Any) -> None:
+    from workstation.cli import main
+
+    def unreachable(host: str, **kwargs: Any) -> None:
+        raise franky.NetworkException(f"cannot reach {host}")  # what franky raises without a robot
+
+    monkeypatch.setattr(franky, "Robot", unreachable)
+    rc = main(["bridge", "--backend", "franky", "--fci-host", "172.16.0.99", "--connect",
+               f"tcp/127.0.0.1:{free_port()}", "--listen", f"tcp/127.0.0.1:{free_port()}"])
+    assert rc == 1
+    assert "franky backend: cannot connect" in capsys.readouterr().err

@@ -172,11 +172,12 @@ def test_absurd_and_nonfinite_commands_are_rejected_and_stop_the_yaw() -> None:
     assert out.yaw_rate_rad_s == pytest.approx(0.5)
     for bad in (float("nan"), 1e9, float("-inf")):
         assert wd.submit(yaw_cmd(bad, now, 1000.0, seq=1), now) != ""
+    assert wd.submit(yaw_cmd(0.5, now, float("nan"), seq=1), now) != ""  # non-finite validity
     for _ in range(300):
         out = mg.step(q, now)
         now += MS
     assert out.yaw_rate_rad_s == 0.0
-    assert wd.stats.rejected == 3
+    assert wd.stats.rejected == 4
     # A merely large finite command is clamped to the yaw limit, not rejected.
     assert wd.submit(yaw_cmd(50.0, now, 1000.0, seq=2), now) == ""
     for _ in range(400):
@@ -347,3 +348,24 @@ def test_limits_refuse_values_above_the_panda() -> None:
         Limits(yaw_rate_rad_s=float("nan"))
     with pytest.raises(ValueError, match="absurd"):
         Limits(absurd_yaw_rate_rad_s=0.1)
+
+
+def test_a_robot_error_mid_push_ramps_out_within_the_limits_and_latches() -> None:
+    mg, _ = make()
+    q = np.array([0.0, 0.0, 0.0, 1.0])
+    rec = Recorder()
+    mg.start_push(PushSpec("linear", 0.1, 2.0, 1), 1)
+    for k in range(1000):
+        out = mg.step(q, k * MS)
+        rec.add(out.linear_m_s, out.angular_rad_s)
+    assert np.linalg.norm(out.linear_m_s) > 0.05
+    mg.set_error()
+    phases = set()
+    for k in range(1000, 1600):
+        out = mg.step(q, k * MS)
+        rec.add(out.linear_m_s, out.angular_rad_s)
+        phases.add(out.phase)
+    assert phases == {"stopping", "error"} and out.phase == "error" and mg.at_rest
+    speeds = np.linalg.norm(np.array(rec.v)[1001:, :3], axis=1)
+    assert np.all(np.diff(speeds) <= 1e-12)  # a ramp, not a jolt
+    rec.assert_within(Limits())

@@ -15,9 +15,11 @@ from workstation.cli import main
 def test_render_examples_writes_rest_base_and_mid_contact_pngs(tmp_path: Path) -> None:
     assert main(["sim", "render-examples", "--out", str(tmp_path / "fig")]) == 0
     names = ("rest", "contact_base", "contact_mid")
-    imgs = {n: cv2.imread(str(tmp_path / "fig" / f"{n}.png")) for n in names}
-    for name, img in imgs.items():
+    imgs: dict[str, np.ndarray] = {}
+    for name in names:
+        img = cv2.imread(str(tmp_path / "fig" / f"{name}.png"))
         assert img is not None and img.shape == (240, 320, 3), name
+        imgs[name] = img
         small = cv2.imread(str(tmp_path / "fig" / f"{name}_64.png"))
         assert small is not None and small.shape == (64, 64, 3)
     strip = cv2.imread(str(tmp_path / "fig" / "fig_5_2.png"))

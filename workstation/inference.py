@@ -262,9 +262,13 @@ class _CLMGraph(nn.Module):
 def _export(module: nn.Module, args: tuple[Tensor, ...], names: Sequence[str], outputs: Sequence[str],
             path: Path, dynamic_shapes: dict[str, Any] | None = None) -> None:
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    # The exporter's own progress and INFO chatter would drown a command's output.
+    noisy = [logging.getLogger(n) for n in ("torch", "torch.onnx", "onnxscript", "onnx_ir")]
+    levels = [lg.level for lg in noisy]
     with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
         warnings.simplefilter("ignore")
-        logging.getLogger("torch").setLevel(logging.ERROR)
+        for lg in noisy:
+            lg.setLevel(logging.ERROR)
         try:
             torch.onnx.export(module.eval(), args, str(tmp), dynamo=True, external_data=False,
                               input_names=list(names), output_names=list(outputs), verbose=False,
@@ -272,6 +276,9 @@ def _export(module: nn.Module, args: tuple[Tensor, ...], names: Sequence[str], o
         except Exception as exc:
             tmp.unlink(missing_ok=True)
             raise InferenceError(f"ONNX export of {path.name} failed: {exc}") from exc
+        finally:
+            for lg, level in zip(noisy, levels, strict=True):
+                lg.setLevel(level)
     os.replace(tmp, path)
 
 
@@ -407,8 +414,9 @@ class _EncodingCache:
         self.misses = 0
 
     def get(self, frame: F32) -> F32 | None:
+        probe = frame[:, ::8, ::8]  # a 1/64 sample rejects most non-matching entries cheaply
         for stored, enc in reversed(self._items):
-            if np.array_equal(stored, frame):
+            if np.array_equal(stored[:, ::8, ::8], probe) and np.array_equal(stored, frame):
                 self.hits += 1
                 return enc
         self.misses += 1
@@ -419,7 +427,10 @@ class _EncodingCache:
 
 
 class ExportedPredictor:
-    """ONNX graphs on OpenVINO or onnxruntime; same results as :class:`EagerPredictor` within tolerance."""
+    """ONNX graphs on OpenVINO or onnxruntime; same results as :class:`EagerPredictor` within tolerance.
+
+    Not for concurrent calls: the controller runs it on one inference thread.
+    """
 
     def __init__(self, bundle: ModelBundle, backend: str = "openvino", precision: str = "default",
                  threads: int | None = None, cache_dir: Path | None = None,

@@ -6,8 +6,9 @@ with ``--system-site-packages``), so it is imported only when this source connec
 The frame duration is pinned with ``FrameDurationLimits`` so the sensor runs at
 exactly ``fps``; ``exposure_us``/``analogue_gain`` switch auto exposure off so the
 LED's brightness never makes the exposure hunt. Each request carries
-``SensorTimestamp`` (start of exposure, CLOCK_MONOTONIC, ns) and, on recent
-libcamera, ``FrameWallClock`` (the same instant on CLOCK_REALTIME).
+``SensorTimestamp`` (start of exposure of the first line, ns; libcamera documents
+CLOCK_BOOTTIME, which equals CLOCK_MONOTONIC on a Pi that never suspends) and, on
+recent libcamera, ``FrameWallClock`` (the same instant on CLOCK_REALTIME, ns).
 """
 
 from __future__ import annotations
@@ -64,9 +65,9 @@ class Picamera2Camera(Camera):
             raise CameraError(f"no CSI camera {self._index} ({exc}): check the ribbon cable and the "
                               "dtoverlay in /boot/firmware/config.txt") from None
         self._model = str(cam.camera_properties.get("Model", "picamera2"))
-        # BGR888 in libcamera's naming is what OpenCV calls BGR when read as (H, W, 3).
+        # picamera2's "RGB888" arrays are ordered B, G, R per pixel: OpenCV's BGR, no conversion.
         config = cam.create_video_configuration(
-            main={"size": (self.width, self.height), "format": "BGR888"},
+            main={"size": (self.width, self.height), "format": "RGB888"},
             controls=self._controls, buffer_count=4, queue=False)
         cam.configure(config)
         cam.start()
@@ -81,10 +82,9 @@ class Picamera2Camera(Camera):
                 self._cam = None
 
     def _read(self, timeout_s: float) -> RawFrame | None:
-        job = self._cam.capture_request(wait=False)
-        request = self._cam.wait(job, timeout=timeout_s)
-        if request is None:
-            return None
+        # Blocks for at most one frame period while the sensor runs; if the camera hangs it
+        # blocks on, the capture loop's heartbeat stops and the systemd watchdog restarts us.
+        request = self._cam.capture_request()
         try:
             image = request.make_array("main")[:, :, :3].copy()
             meta = request.get_metadata()

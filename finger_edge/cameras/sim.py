@@ -37,7 +37,6 @@ class SimCamera(Camera):
         self._cond = threading.Condition()
         self._sub: Subscription | None = None
         self.overflow = 0  # renders lost because the capture side fell `queue_frames` behind
-        self._size_warned = False
 
     @property
     def model(self) -> str:
@@ -75,8 +74,9 @@ class SimCamera(Camera):
                 return None
             msg = self._queue.popleft()
         image = frame_image(msg)
-        if (msg.width, msg.height) != (self.width, self.height) and not self._size_warned:
-            self._size_warned = True
-            log.warning("sim renders are %dx%d, the camera is declared %dx%d: passing them through",
-                        msg.width, msg.height, self.width, self.height)
+        if (msg.width, msg.height) != (self.width, self.height):
+            # The simulated world decides its render size: adopt it, so status shows the real mode.
+            log.info("sim renders are %dx%d (declared %dx%d): using the render size",
+                     msg.width, msg.height, self.width, self.height)
+            self._width, self._height = msg.width, msg.height
         return RawFrame(image, msg.sim_time_ns, msg.stamp_wall_ns)

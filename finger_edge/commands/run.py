@@ -15,6 +15,7 @@ import logging
 import signal
 import sys
 import threading
+from dataclasses import replace
 from typing import Any
 
 from finger_edge.config import HANDOFFS, PIN_FACTORIES, SOURCES
@@ -22,6 +23,11 @@ from protocol.messages import ENCODINGS
 from protocol.transport import add_connection_args
 
 log = logging.getLogger(__name__)
+
+#: DESIGN.md measured that DROP loses frames under CPU load unless the queue may wait a
+#: little; the wait happens in the encoder thread (never the capture thread), inside the ring.
+WAIT_BEFORE_DROP_KEY = "transport/link/tx/queue/congestion_control/drop/wait_before_drop"
+WAIT_BEFORE_DROP_US = 5000
 
 # flag dest -> (table, key)
 _FLAG_FIELDS: dict[str, tuple[str, str]] = {
@@ -128,6 +134,9 @@ def run(args: argparse.Namespace) -> int:
 
     config = load_edge_config(args.config, overrides_from_args(args))
     settings = settings_from_args(args)
+    if WAIT_BEFORE_DROP_KEY not in settings.extra_json5:
+        settings = replace(settings, extra_json5={**settings.extra_json5,
+                                                  WAIT_BEFORE_DROP_KEY: WAIT_BEFORE_DROP_US})
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: Any) -> None:

@@ -116,7 +116,8 @@ class FrankyBackend:
                 stop = self._franky.CartesianVelocityStopMotion(
                     self._franky.RelativeDynamicsFactor(self.config.relative_dynamics_factor))
                 robot.move(stop, asynchronous=True)
-                robot.join_motion(timeout=self.config.stop_timeout_s)
+            # Also when the last motion was a zero twist: let franky finish it before we let go.
+            robot.join_motion(timeout=self.config.stop_timeout_s)
         except Exception as exc:  # the robot's own reflexes stop it; report and let go
             log.error("franky stop failed: %r", exc)
         finally:

@@ -197,8 +197,8 @@ class MotionGenerator:
 
     Phases: ``idle`` (no push yet), ``pushing`` (reference running, yaw applied),
     ``stopping`` (a stop was requested: the reference and the yaw ramp out),
-    ``done`` (at rest after a push or a stop), ``error`` (set by the bridge when
-    the backend reports an error). The residual yaw is only applied while
+    ``done`` (at rest after a push or a stop), ``error`` (the backend reported an
+    error: ramped out like a stop, then latched). The residual yaw is only applied while
     pushing: an idle robot does not move on a stray command.
     """
 
@@ -220,6 +220,7 @@ class MotionGenerator:
         self._stop_t_s = 0.0
         self._stop_from: tuple[Vec, Vec] = (np.zeros(3), np.zeros(3))
         self._last_ref: tuple[Vec, Vec] = (np.zeros(3), np.zeros(3))
+        self._error = False
 
     @property
     def busy(self) -> bool:
@@ -246,7 +247,11 @@ class MotionGenerator:
         self.phase = "stopping"
 
     def set_error(self) -> None:
-        self.phase = "error"
+        """The backend reports an error: ramp out like a stop, then stay in ``error``."""
+        self._error = True
+        self.stop()
+        if self.phase != "stopping":
+            self.phase = "error"
 
     def step(self, orientation_xyzw: Vec, now_ns: int) -> MotionOutput:
         dt = self.dt_s
@@ -276,6 +281,6 @@ class MotionGenerator:
             if self.push_t_s >= self.spec.duration_s and self.at_rest:
                 self.phase = "done"
         elif self.phase == "stopping" and self._stop_t_s >= self.stop_time_s and self.at_rest:
-            self.phase = "done"
+            self.phase = "error" if self._error else "done"
         return MotionOutput(out_lin, out_ang, float(out_ang[2]) if math.isfinite(out_ang[2]) else 0.0,
                             self.phase, self.push_t_s)

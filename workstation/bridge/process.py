@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import threading
 import time
 from dataclasses import dataclass, field, replace
@@ -39,7 +40,7 @@ import zenoh
 
 from protocol import keys
 from protocol.clock import mono_ns, wall_ns
-from protocol.codec import DecodeError
+from protocol.codec import DecodeError, Message
 from protocol.messages import PushReply, PushRequest, PushSpec, RobotState, SimCameraFrame, YawCommand
 from protocol.transport import (
     MessagePublisher,
@@ -61,6 +62,28 @@ log = logging.getLogger(__name__)
 CLOCKS = ("realtime", "lockstep")
 
 
+class _BlockingPublisher:
+    """Express, INTERACTIVE_HIGH like a live stream, but blocks rather than drops."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self.key = key
+        self.sent = 0
+        self._pub = session.declare_publisher(key, express=True,
+                                              congestion_control=zenoh.CongestionControl.BLOCK,
+                                              priority=zenoh.Priority.INTERACTIVE_HIGH)
+
+    def put(self, msg: Message) -> None:
+        self._pub.put(msg.encode())
+        self.sent += 1
+
+    def close(self) -> None:
+        self._pub.undeclare()
+
+
+class BackendConnectError(RuntimeError):
+    """The backend could not connect (no robot at that address, MuJoCo missing, ...)."""
+
+
 @dataclass(frozen=True)
 class BridgeConfig:
     """The ``[bridge]`` table."""
@@ -78,6 +101,9 @@ class BridgeConfig:
     stop_time_s: float = 0.2  # how long a stop ramps the reference out
     max_stop_s: float = 3.0  # give up waiting for rest after a stop (then disconnect anyway)
     max_lag_periods: int = 50  # realtime: periods of lag before the schedule moves on
+    # 1-99: run the motion loop thread SCHED_FIFO at this priority (needs rtprio rights, as
+    # libfranka does); 0: ordinary scheduling. Falls back to ordinary with a warning.
+    realtime_priority: int = 0
 
     def __post_init__(self) -> None:
         keys.robot(self.robot_id, "state")
@@ -92,6 +118,8 @@ class BridgeConfig:
             raise ValueError("lockstep_timeout_ms and stop_time_s must be > 0, max_stop_s >= stop_time_s")
         if self.max_lag_periods < 1:
             raise ValueError("max_lag_periods must be >= 1")
+        if not 0 <= self.realtime_priority <= 99:
+            raise ValueError(f"realtime_priority must be in [0, 99], got {self.realtime_priority}")
 
 
 @dataclass
@@ -135,6 +163,7 @@ class Bridge:
         self._now_ns = 0  # bridge clock (stamp) of the current period
         self._next_start_ns = 0  # stamp at which a push accepted now would start
         self._answered = threading.Event()
+        self._last_state: RobotState | None = None
         camera = isinstance(backend, CameraBackend) and backend.camera_enabled
         self._camera: CameraBackend | None = backend if camera else None  # type: ignore[assignment]
 
@@ -193,17 +222,28 @@ class Bridge:
     def run(self, duration_s: float = 0.0) -> BridgeReport:
         cfg = self.config
         with open_session(self.zenoh_settings) as session:
-            state_pub = MessagePublisher(session, keys.robot_state(cfg.robot_id), live=True)
-            # Lockstep waits for the answer to every frame: a dropped frame would cost a timeout,
-            # so there the camera blocks instead of dropping when the link is congested.
+            # Lockstep has no real robot to keep in time, so there the state stream blocks
+            # instead of dropping when the link is congested: recorders get every state.
             lockstep = cfg.clock == "lockstep"
-            cam_pub = MessagePublisher(session, keys.sim_camera(cfg.finger_id), live=not lockstep,
-                                       control=lockstep)
+            state_pub = MessagePublisher(session, keys.robot_state(cfg.robot_id), live=not lockstep,
+                                         control=lockstep)
+            # The sim camera never drops (the sim finger source is lossless, INTERFACES.md; in
+            # lockstep a lost frame would cost a timeout); at the state stream's priority so the
+            # large frames cannot overtake the states.
+            cam_pub = _BlockingPublisher(session, keys.sim_camera(cfg.finger_id))
             queryable = session.declare_queryable(keys.robot_push(cfg.robot_id), self._on_push_query)
             sub = Subscription(session, keys.robot_cmd(cfg.robot_id), self._on_command, YawCommand)
             try:
                 with liveliness_token(session, keys.robot_alive(cfg.robot_id)):
                     self._loop(state_pub, cam_pub, duration_s)
+                    if self._last_state is not None:
+                        # The stream drops under load; the final state must reach everyone.
+                        # Same priority and express as the stream, so it cannot overtake the states
+                        # before it; only the congestion policy differs.
+                        priority = zenoh.Priority.REAL_TIME if lockstep else zenoh.Priority.INTERACTIVE_HIGH
+                        session.put(keys.robot_state(cfg.robot_id), self._last_state.encode(),
+                                    congestion_control=zenoh.CongestionControl.BLOCK,
+                                    priority=priority, express=True)
             finally:
                 sub.close()
                 queryable.undeclare()
@@ -211,9 +251,19 @@ class Bridge:
                 state_pub.close()
         return self.report
 
-    def _loop(self, state_pub: MessagePublisher, cam_pub: MessagePublisher, duration_s: float) -> None:
+    def _loop(self, state_pub: MessagePublisher, cam_pub: _BlockingPublisher, duration_s: float) -> None:
         cfg, backend = self.config, self.backend
-        backend.connect()
+        try:
+            backend.connect()
+        except Exception as exc:  # a missing robot or MuJoCo is an error to report, not a traceback
+            raise BackendConnectError(f"{backend.name} backend: cannot connect: {exc}") from exc
+        if cfg.realtime_priority > 0:
+            try:
+                # pid 0 = the calling thread on Linux: only the motion loop, not Zenoh's threads.
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(cfg.realtime_priority))
+                log.info("motion loop runs SCHED_FIFO priority %d", cfg.realtime_priority)
+            except (OSError, AttributeError) as exc:
+                log.warning("cannot get real-time priority (%s); running with ordinary scheduling", exc)
         simulated = backend.simulated
         epoch_wall, epoch_mono = wall_ns(), mono_ns()
         frame_period_ns = 1e9 / cfg.camera_rate_hz
@@ -247,16 +297,22 @@ class Bridge:
                         log.error("robot in error: %s", error)
                         self._error = error
                         self.motion.set_error()
+                    to_start = None
                     if self._pending is not None and not self.motion.busy and not self._error:
-                        spec, push_id = self._pending
+                        to_start = self._pending  # stays pending (so: busy) until it has started
+                    # A push accepted from here on starts in the next period.
+                    self._next_start_ns = stamp_wall + self.period_ns
+                if to_start is not None:
+                    spec, push_id = to_start
+                    # Outside the lock: a fresh sim world takes a few hundred ms to build, and
+                    # commands and queries must not wait for it.
+                    backend.on_push(spec, push_id)
+                    with self._lock:
                         self._pending = None
-                        backend.on_push(spec, push_id)
                         self.watchdog.clear()
                         self.motion.start_push(spec, push_id)
                         self.report.pushes += 1
                         started = True
-                    # A push accepted from here on starts in the next period.
-                    self._next_start_ns = stamp_wall + self.period_ns
                 if started:
                     frame_origin_ns, frame_index = sim_ns, 0
                 pose = backend.pose()
@@ -302,6 +358,16 @@ class Bridge:
                             epoch_wall += drift
                             epoch_mono += drift
                             self.report.clock_jumps += 1
+            # The state after the last step, at rest: sent reliably by run() once the loop is over.
+            position, quat = backend.pose().as_arrays()
+            if simulated:
+                stamp_wall, stamp_mono = epoch_wall + sim_ns, epoch_mono + sim_ns
+            else:
+                stamp_wall, stamp_mono = wall_ns(), mono_ns()
+            lim = self.motion.limiter
+            rest = MotionOutput(lim.linear.v.copy(), lim.angular.v.copy(), float(lim.angular.v[2]),
+                                self.motion.phase, self.motion.push_t_s)
+            self._last_state = self._state(seq, stamp_wall, stamp_mono, position, quat, rest)
         finally:
             backend.disconnect()
             self.report.sim_time_s = sim_ns / 1e9
@@ -327,7 +393,7 @@ class Bridge:
             self._answered.wait(remaining)
             self._answered.clear()
 
-    def _publish_frame(self, pub: MessagePublisher, seq: int, sim_ns: int, stamp_wall: int) -> None:
+    def _publish_frame(self, pub: _BlockingPublisher, seq: int, sim_ns: int, stamp_wall: int) -> None:
         assert self._camera is not None
         image = np.ascontiguousarray(self._camera.render(), dtype=np.uint8)
         truth = self._camera.contact()

@@ -185,9 +185,13 @@ def run_bench(cfg: BenchConfig) -> dict[str, Any]:
         bundle = random_bundle(cfg.seed)
         model_desc = "random weights (no model given and no workstation/models/default/): timing only"
     threads = cfg.threads or default_threads()
+    load_before = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     t0 = time.perf_counter()
     predictor = make_predictor(bundle, cfg.backend, precision=cfg.precision, threads=threads,
                                cache_dir=cfg.cache_dir, carry_state=cfg.carry_state)
+    warm_up = getattr(predictor, "warm_up", None)
+    if warm_up is not None:
+        warm_up()  # export + compile now, not inside the first timed step
     setup_s = time.perf_counter() - t0
     tcfg = bundle.tfm_config
     c, h = tcfg.context, tcfg.horizon
@@ -215,13 +219,16 @@ def run_bench(cfg: BenchConfig) -> dict[str, Any]:
     tfm_ms: list[float] = []
     clm_ms: list[float] = []
     f2c_ms: list[float] = []
+    step_cpu_ms: list[float] = []
     fast_deadline = time.perf_counter() + 0.6 * cfg.duration_s
     clm_frames = images[:h + 1]
     for i in range(cfg.steps):
         fr, po = window(i + 5)
+        cpu = time.process_time()
         a = time.perf_counter()
         predictor.step(fr, po, reference)
         b = time.perf_counter()
+        step_cpu_ms.append((time.process_time() - cpu) * 1e3)
         predictor.predict(fr, po)
         d = time.perf_counter()
         predictor.locate(clm_frames, reference)
@@ -260,6 +267,10 @@ def run_bench(cfg: BenchConfig) -> dict[str, Any]:
         "clm_ms": summary(clm_ms),
         "frame_to_command_ms": summary(f2c_ms),
         "baseline_eager_step_ms": summary(eager_ms),
+        # CPU time this process spent per control step (all its threads): on a machine that
+        # other processes keep busy, wall time stretches but this does not (much), so with
+        # --threads 1 it estimates the step's wall time on an idle machine.
+        "control_step_cpu_ms": summary(step_cpu_ms),
         "backend": predictor.backend,
         "threads": int(threads),
         "precision": predictor.precision,
@@ -275,6 +286,9 @@ def run_bench(cfg: BenchConfig) -> dict[str, Any]:
         "frame_to_command_steps_with_prediction": predicted(),
         "timer_floor_ms": summary(floor_ms) if floor_ms else None,
         "setup_s": round(setup_s, 2),
+        # Other processes on the same cores stretch every figure: the 1-minute load average
+        # before and after says how busy the machine was (2.0 = both of 2 cores busy).
+        "load_average_1min": [load_before, os.getloadavg()[0] if hasattr(os, "getloadavg") else None],
         "versions": {"torch": torch.__version__, "python": platform.python_version(),
                      **_backend_versions()},
     }
@@ -297,10 +311,11 @@ def _print_table(r: dict[str, Any]) -> None:
     print(f"backend {r['backend']} precision {r['precision']} threads {r['threads']} on {r['cpu']}")
     print(f"{'':24s} {'p50 ms':>9s} {'p90 ms':>9s} {'p99 ms':>9s} {'n':>5s}")
     for key in ("control_step_ms", "tfm_ms", "clm_ms", "frame_to_command_ms", "baseline_eager_step_ms",
-                "timer_floor_ms"):
+                "control_step_cpu_ms", "timer_floor_ms"):
         s = r.get(key)
         if s:
             print(f"{key:24s} {s['p50']:9.2f} {s['p90']:9.2f} {s['p99']:9.2f} {s['n']:5d}")
+    print(f"load average (1 min) before/after: {r['load_average_1min']}")
     print(f"speed-up over eager: {r['speedup_vs_eager']}x; frame-to-command: {r['frame_to_command_path']}")
 
 

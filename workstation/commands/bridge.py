@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import logging
 import signal
+import sys
 from dataclasses import replace
 from pathlib import Path
 from types import FrameType
@@ -44,6 +45,8 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--robot-id", help="robot id in the keys (default panda0)")
     p.add_argument("--finger-id", help="finger whose sim camera this bridge publishes (default finger0)")
     p.add_argument("--clock", choices=("realtime", "lockstep"), help="sim clock (default realtime)")
+    p.add_argument("--rt-priority", type=int, metavar="N",
+                   help="run the motion loop SCHED_FIFO at priority 1-99 (needs rtprio rights)")
     p.add_argument("--duration-s", type=float, default=0.0,
                    help="stop after this long on the bridge clock (sim time in sim); 0 = until signalled")
     sim = p.add_argument_group("sim backend")
@@ -104,13 +107,14 @@ def build_backend(args: argparse.Namespace, config_path: Path | None, dt_s: floa
 
 def run(args: argparse.Namespace) -> int:
     from workstation.bridge.limits import Limits
-    from workstation.bridge.process import Bridge, BridgeConfig
+    from workstation.bridge.process import BackendConnectError, Bridge, BridgeConfig
 
     _validate(args)
     config_path: Path | None = args.config
     zenoh_settings = settings_from_args(args)
     bcfg = _override(load_section(BridgeConfig, config_path, "bridge"), "bridge flags",
-                     robot_id=args.robot_id, finger_id=args.finger_id, clock=args.clock)
+                     robot_id=args.robot_id, finger_id=args.finger_id, clock=args.clock,
+                     realtime_priority=args.rt_priority)
     limits = load_section(Limits, config_path, "limits")
     backend = build_backend(args, config_path, 1.0 / bcfg.rate_hz)
     try:
@@ -124,6 +128,9 @@ def run(args: argparse.Namespace) -> int:
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         report = bridge.run(duration_s=args.duration_s)
+    except BackendConnectError as exc:
+        print(f"tfm-workstation bridge: {exc}", file=sys.stderr)
+        return 1
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)

@@ -16,7 +16,6 @@ by its pid with SIGTERM. Ends by itself in well under five minutes.
 from __future__ import annotations
 
 import argparse
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 

@@ -77,6 +77,7 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--model", type=Path, metavar="DIR", help="model folder (default: the shipped default)")
     p.add_argument("--backend", default="auto", choices=("auto", "eager", "openvino", "onnxruntime"),
                    help="inference path for TFM and CLM (default auto, as `run`)")
+    p.add_argument("--threads", type=int, default=None, help="CPU threads for inference (default: all)")
     p.add_argument("--bench-json", type=Path, metavar="FILE",
                    help="take the modelled latencies from a `tfm-workstation bench --json` file")
     p.add_argument("--config", type=Path, metavar="FILE",
@@ -118,7 +119,7 @@ def main(args: argparse.Namespace) -> int:
     needs_clm = cfg.s_t_source == "clm" and any(c != "open-loop" for c in controllers)
     if "dfpc" in controllers or needs_clm or args.model is not None:
         try:
-            models = load_models(args.model, backend=args.backend)
+            models = load_models(args.model, backend=args.backend, threads=args.threads)
         except Exception as exc:
             print(f"tfm-workstation experiment: cannot load the model folder "
                   f"{args.model or '(default)'}: {exc}", file=sys.stderr)
@@ -127,7 +128,8 @@ def main(args: argparse.Namespace) -> int:
 
     specs = plan_trials(args.seed, controllers, trajectories, scenes, zones, repeats)
     print(f"{len(specs)} trials: controllers {','.join(controllers)}, trajectories {','.join(trajectories)}, "
-          f"scenes {','.join(scenes)}, zones {','.join(map(str, zones))}, {repeats} repeats, seed {args.seed}; "
+          f"scenes {','.join(scenes)}, zones {','.join(map(str, zones))}, {repeats} repeats, "
+          f"seed {args.seed}; "
           f"latency (ms, sim time) " + ", ".join(f"{c} {cfg.latency_ms(c):g}" for c in controllers),
           file=sys.stderr)
     recording = RerunTrials(args.rerun) if args.rerun is not None else None

@@ -43,6 +43,9 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--spacing-mm", type=float, default=5.0, help="calibration: between locations (default 5)")
     p.add_argument("--depths", type=int, default=15, help="calibration: presses per location (default 15)")
     p.add_argument("--step-mm", type=float, default=1.0, help="calibration: deeper by this each press")
+    p.add_argument("--frames-per-press", type=int, default=2, help="calibration (sim): renders per press")
+    p.add_argument("--shear-ratio", type=float, default=0.5,
+                   help="calibration (sim): random tangential force up to this x normal (0: pure presses)")
     p.add_argument("--finger-id", default="finger0")
     p.add_argument("--robot-id", default="panda0")
     p.add_argument("--jpeg-quality", type=int, default=90, help="sim: JPEG quality (edge agent default 90)")

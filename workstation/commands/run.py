@@ -2,7 +2,8 @@
 
     tfm-workstation run --controller dfpc --model workstation/models/default \\
         --finger-id finger0 --robot-id panda0 --rerun spawn
-    tfm-workstation run --controller pd --clock sim --rerun save:runs/pd.rrd --duration-s 30
+    tfm-workstation run --controller pd --clock sim --rerun save:runs/pd.rrd --duration-s 30 \\
+        --push linear:0.05:2.0:+1
     tfm-workstation run --controller dfpc --rerun serve --connect tcp/192.168.1.20:7447
 
 Subscribes to the finger's frames and the bridge's robot state, answers every
@@ -51,8 +52,47 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--duration-s", type=float, default=None,
                    help="stop after this many seconds (default: until SIGINT/SIGTERM)")
     p.add_argument("--threads", type=int, default=None, help="torch threads for inference")
+    p.add_argument("--push", type=parse_push, default=None, metavar="SPEC",
+                   help="ask the bridge for one reference push once the no-contact reference is "
+                        "captured: linear:DIST_M:DURATION_S:DIR or "
+                        "circular:DIST_M:DURATION_S:DIR:RISE_M:ROLL_RAD (e.g. linear:0.05:2.0:+1)")
     add_connection_args(p)
     p.set_defaults(func=run)
+
+
+def parse_push(text: str) -> Any:
+    """``linear:0.05:2.0:+1`` -> PushSpec; argparse reports a bad value by name."""
+    from protocol.codec import MessageError
+    from protocol.messages import PushSpec
+
+    parts = text.split(":")
+    try:
+        if parts[0] == "linear" and len(parts) == 4:
+            return PushSpec("linear", float(parts[1]), float(parts[2]), int(parts[3]))
+        if parts[0] == "circular" and len(parts) == 6:
+            return PushSpec("circular", float(parts[1]), float(parts[2]), int(parts[3]),
+                            float(parts[4]), float(parts[5]))
+    except (ValueError, MessageError) as exc:
+        raise argparse.ArgumentTypeError(f"bad push {text!r}: {exc}") from None
+    raise argparse.ArgumentTypeError(
+        f"push must be linear:DIST_M:DURATION_S:DIR or circular:DIST_M:DURATION_S:DIR:RISE_M:ROLL_RAD, "
+        f"got {text!r}")
+
+
+def _request_push(session: Any, robot_id: str, spec: Any) -> None:
+    from protocol.messages import PushReply, PushRequest
+    from protocol.transport import query
+
+    request = PushRequest(spec=spec, requested_by="tfm-workstation run")
+    result = query(session, keys.robot_push(robot_id), request, expect=PushReply, timeout_s=2.0)
+    for reply in result.replies:
+        if reply.accepted:
+            log.info("push %d accepted: %s", reply.push_id, spec)
+        else:
+            log.warning("push rejected: %s", reply.reason)
+    if not result.replies:
+        log.warning("no bridge answered the push request on %s %s", keys.robot_push(robot_id),
+                    "; ".join(result.errors))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -129,12 +169,18 @@ def run(args: argparse.Namespace) -> int:
                      keys.finger_frame(args.finger_id), keys.robot_cmd(args.robot_id),
                      sync_cfg.policy, args.clock)
             deadline = None if args.duration_s is None else time.monotonic() + args.duration_s
+            push_pending = args.push is not None
             try:
                 while not stop.is_set():
+                    # Push once the no-contact reference is in and the bridge's state is arriving.
+                    if push_pending and loop.contact.reference is not None \
+                            and live.stats.steps > contact_cfg.reference_frames + 5:
+                        _request_push(session, args.robot_id, args.push)
+                        push_pending = False
                     remaining = 0.5 if deadline is None else deadline - time.monotonic()
                     if remaining <= 0:
                         break
-                    stop.wait(min(0.5, remaining))
+                    stop.wait(min(0.1 if push_pending else 0.5, remaining))
             finally:
                 live.stop()
             st = live.stats

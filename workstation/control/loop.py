@@ -83,6 +83,11 @@ class ModelSHat:
 
     def __call__(self, request: PredictionRequest) -> SHatPrediction:
         scaled = np.asarray(self.scaler.transform(request.poses), np.float32)  # (c+h, 6)
+        step = getattr(self.predictor, "step", None)
+        if step is not None:
+            # One fused call (workstation.inference): rollout and CLM in a single graph.
+            out = step(request.frames, scaled, request.reference)
+            return SHatPrediction(np.asarray(out.s_pred, float), np.asarray(out.pred, np.float32))
         frames = np.asarray(self.predictor.predict(request.frames, scaled), np.float32)  # (h, 3, H, W)
         s_hat = np.asarray(self.predictor.locate(frames, request.reference), float)  # (h,)
         return SHatPrediction(s_hat, frames)

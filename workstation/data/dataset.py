@@ -106,11 +106,23 @@ def _episode_arrays(folder: Path) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np
     s_true = np.full(n, np.nan, np.float32)
     force = np.zeros(n, np.float32)
     reference = 0
-    if ep.truth and n:
-        t_stamp = np.array([int(t["stamp_wall_ns"]) for t in ep.truth], np.int64)
+    # Live calibration labels cover an interval of capture times rather than one frame.
+    intervals = [t for t in ep.truth if "label_from_wall_ns" in t]
+    point_truth = [t for t in ep.truth if "stamp_wall_ns" in t]
+    if intervals and n:
+        contact = np.zeros(n, bool)
+        for t in intervals:
+            inside = (stamps >= int(t["label_from_wall_ns"])) & (stamps <= int(t["label_to_wall_ns"]))
+            if t.get("contact_s") is not None:
+                s_true[inside] = float(t["contact_s"])
+                contact |= inside
+        free = np.flatnonzero(~contact)
+        reference = int(free[0]) if len(free) else 0
+    if point_truth and n:
+        t_stamp = np.array([int(t["stamp_wall_ns"]) for t in point_truth], np.int64)
         order = np.argsort(t_stamp)
         t_stamp = t_stamp[order]
-        truth = [ep.truth[i] for i in order]
+        truth = [point_truth[i] for i in order]
         j = np.clip(np.searchsorted(t_stamp, stamps), 0, len(t_stamp) - 1)
         j_prev = np.clip(j - 1, 0, len(t_stamp) - 1)
         pick = np.where(np.abs(t_stamp[j_prev] - stamps) < np.abs(t_stamp[j] - stamps), j_prev, j)

@@ -30,7 +30,15 @@ from typing import Any
 import numpy as np
 
 from protocol import keys
-from protocol.messages import ControlTelemetry, PushReply, PushRequest, PushSpec, RobotState, SimCameraFrame, TactileFrame
+from protocol.messages import (
+    ControlTelemetry,
+    PushReply,
+    PushRequest,
+    PushSpec,
+    RobotState,
+    SimCameraFrame,
+    TactileFrame,
+)
 from protocol.transport import Subscription, ZenohSettings, alive_keys, open_session, query
 from workstation.demo.processes import ChildFailed, ProcessSet, python_command, wait_for
 from workstation.experiment.metrics import trial_metrics
@@ -248,7 +256,8 @@ def _result(rec: PushRecord, seed: int, direction: int, scene: str) -> TrialResu
     keep = [i for i in range(len(t)) if i == 0 or t[i] > t[i - 1]]
     t, s, actions, s_est = ([x[i] for i in keep] for x in (t, s, actions, s_est))  # type: ignore[assignment]
     metrics = trial_metrics(t, s, actions)
-    spec = TrialSpec(rec.controller, "linear", scene, rec.zone, rec.index - 1, seed + rec.index - 1, direction)
+    spec = TrialSpec(rec.controller, "linear", scene, rec.zone, rec.index - 1, seed + rec.index - 1,
+                     direction)
     comp = float(np.mean(rec.compute_ms)) if rec.compute_ms else 0.0
     return TrialResult(spec=spec, metrics=metrics, t_s=t, s_true=s, action_rad_s=actions, s_est=s_est,
                        latency_ms=comp, measured_ms=list(rec.compute_ms))
@@ -296,8 +305,8 @@ def run_demo(cfg: DemoConfig, say: Callable[[str], None] = print) -> int:
             wait_for(lambda: bool(alive_keys(session, keys.finger_alive(finger_id), 0.5)),
                      remaining(cfg.startup_timeout_s), "the finger-edge agent's liveliness token", procs)
             for controller in cfg.controllers:
-                run_args = ["run", "--controller", controller, "--finger-id", finger_id, "--robot-id", robot_id,
-                            "--clock", "wall"]
+                run_args = ["run", "--controller", controller, "--finger-id", finger_id,
+                            "--robot-id", robot_id, "--clock", "wall"]
                 if cfg.model is not None:
                     run_args += ["--model", str(cfg.model)]
                 if cfg.backend != "auto":
@@ -320,9 +329,9 @@ def run_demo(cfg: DemoConfig, say: Callable[[str], None] = print) -> int:
                              remaining(cfg.startup_timeout_s), "the sim bridge's liveliness token", procs)
                     # The controller answers frames once it is up and has its no-contact reference.
                     seen = listener.telemetry_count()
-                    wait_for(lambda: listener.telemetry_count() >= seen + 10,
-                             remaining(cfg.startup_timeout_s), f"telemetry from run --controller {controller}",
-                             procs)
+                    wait_for(lambda seen=seen: listener.telemetry_count() >= seen + 10,
+                             remaining(cfg.startup_timeout_s),
+                             f"telemetry from run --controller {controller}", procs)
                     for k in range(1, cfg.pushes + 1):
                         rec = PushRecord(controller, zone, k)
                         _push(session, robot_id, cfg, rec, listener, procs, remaining(cfg.push_timeout_s))
@@ -359,7 +368,8 @@ def run_demo(cfg: DemoConfig, say: Callable[[str], None] = print) -> int:
     took = time.monotonic() - started
     if bad:
         failures.append("children exited badly: " + ", ".join(f"{n} -> {rc}" for n, rc in bad.items()))
-    say(f"demo: {len(results)} pushes in {took:.0f} s; wrote {rrd}" + (f" and {out / 'demo.json'}" if results else "")
+    wrote = f"{rrd}" + (f" and {out / 'demo.json'}" if results else "")
+    say(f"demo: {len(results)} pushes in {took:.0f} s; wrote {wrote}"
         + f"; {len(codes)} processes ended " + ("cleanly" if not bad else "with errors (see demo-logs/)"))
     if failures:
         for f in failures:

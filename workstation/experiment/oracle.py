@@ -50,7 +50,8 @@ def clone_motion(motion: MotionGenerator, robot_id: str, now_ns: int) -> MotionG
                      (motion.limiter.angular, twin.limiter.angular), (motion.yaw, twin.yaw)):
         dst.v = src.v.copy()
         dst.a = src.a.copy()
-    twin.phase, twin.spec, twin.push_id, twin.push_t_s = motion.phase, motion.spec, motion.push_id, motion.push_t_s
+    twin.phase, twin.spec = motion.phase, motion.spec
+    twin.push_id, twin.push_t_s = motion.push_id, motion.push_t_s
     twin._stop_t_s = motion._stop_t_s
     twin._stop_from = (motion._stop_from[0].copy(), motion._stop_from[1].copy())
     twin._last_ref = (motion._last_ref[0].copy(), motion._last_ref[1].copy())

@@ -144,6 +144,6 @@ def timings_json(results: Iterable[TrialResult]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for c in sorted(per, key=CONTROLLERS.index):
         a = np.asarray(per[c], dtype=np.float64)
-        out[c] = ({"steps": int(a.size), "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
-                   "mean": float(a.mean())} if a.size else {"steps": 0})
+        out[c] = ({"steps": int(a.size), "p50": float(np.percentile(a, 50)),
+                   "p99": float(np.percentile(a, 99)), "mean": float(a.mean())} if a.size else {"steps": 0})
     return {"measured_compute_ms": out}

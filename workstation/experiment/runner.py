@@ -104,11 +104,10 @@ def run_trial(spec: TrialSpec, cfg: ExperimentConfig, models: Models | None,
               contact_config: ContactConfig | None = None,
               observer: TrialObserver | None = None) -> TrialResult:
     """Run one push to the end in the lockstep sim and score it."""
-    from workstation.sim.scene import SceneConfig
-    from workstation.sim.world import SimWorld
-
     from finger_edge.config import AgentConfig
     from finger_edge.pipeline import FrameEncoder
+    from workstation.sim.scene import SceneConfig
+    from workstation.sim.world import SimWorld
 
     kind = "dfpc" if spec.controller == "dfpc-oracle" else spec.controller
     ctrl_cfg = controller_config or ControllerConfig()

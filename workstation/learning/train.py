@@ -231,8 +231,12 @@ def _run_epoch(step: Callable[[Any], Tensor], loader: Any, train: bool, model: n
 
 
 def train(data: Path, out: Path, cfg: TrainConfig, resume: bool = False,
-          cache: Path | None = None) -> dict[str, Any]:
-    """Train ``cfg.model`` on the episodes in ``data`` into the model folder ``out``."""
+          cache: Path | None = None, model_config: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Train ``cfg.model`` on the episodes in ``data`` into the model folder ``out``.
+
+    ``model_config`` overrides the architecture's defaults (TFMConfig / CLMConfig fields),
+    for small models in tests; the shipped models use the thesis's.
+    """
     out.mkdir(parents=True, exist_ok=True)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -240,8 +244,8 @@ def train(data: Path, out: Path, cfg: TrainConfig, resume: bool = False,
     seed_everything(cfg.seed)
     fc = FrameCache.build(data, cache, progress=cfg.progress)
     if cfg.model == "tfm":
-        return _train_tfm(fc, data, out, cfg, device, resume)
-    return _train_clm(fc, data, out, cfg, device, resume)
+        return _train_tfm(fc, data, out, cfg, device, resume, model_config or {})
+    return _train_clm(fc, data, out, cfg, device, resume, model_config or {})
 
 
 def _finish(out: Path, cfg: TrainConfig, history: History, data: Path, extra: dict[str, Any],
@@ -274,12 +278,12 @@ def _finish(out: Path, cfg: TrainConfig, history: History, data: Path, extra: di
 
 
 def _train_tfm(fc: FrameCache, data: Path, out: Path, cfg: TrainConfig, device: torch.device,
-               resume: bool) -> dict[str, Any]:
+               resume: bool, model_config: dict[str, Any]) -> dict[str, Any]:
     from workstation.models.tfm import TFM, TFMConfig
 
     split = split_episodes(fc.episode_names, cfg.seed, cfg.val_fraction)
     scaler = fit_scaler(fc, split.train)
-    tcfg = TFMConfig()
+    tcfg = TFMConfig.from_dict(model_config) if model_config else TFMConfig()
     train_ds = WindowDataset(fc, split.train, scaler, tcfg.window, cfg.stride, cfg.contact_only)
     val_ds = WindowDataset(fc, split.val, scaler, tcfg.window, cfg.stride, cfg.contact_only)
     pool = list(train_ds.starts)
@@ -372,7 +376,7 @@ def clm_diffs(fc: FrameCache, rows: np.ndarray, refs: np.ndarray) -> Tensor:
 
 
 def _train_clm(fc: FrameCache, data: Path, out: Path, cfg: TrainConfig, device: torch.device,
-               resume: bool) -> dict[str, Any]:
+               resume: bool, model_config: dict[str, Any]) -> dict[str, Any]:
     from workstation.models.clm import CLM, CLMConfig
 
     rows, refs, s = clm_samples(fc)
@@ -387,7 +391,7 @@ def _train_clm(fc: FrameCache, data: Path, out: Path, cfg: TrainConfig, device: 
     y = torch.from_numpy(s)
     train_ds = torch.utils.data.TensorDataset(x[train_idx], y[train_idx])
     val_ds = torch.utils.data.TensorDataset(x[val_idx], y[val_idx])
-    ccfg = CLMConfig()
+    ccfg = CLMConfig.from_dict(model_config) if model_config else CLMConfig()
     model = CLM(ccfg).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     history = History()

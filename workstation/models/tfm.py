@@ -160,10 +160,10 @@ class TFM(nn.Module):
         poses (B, c+h, 6) scaled -> predictions (B, h, 3, H, W) in [0, 1] of frames c .. c+h-1."""
         cfg = self.config
         c, h = cfg.context, cfg.horizon
-        b, n = frames.shape[:2]
         if frames.ndim != 5 or frames.shape[2:] != (cfg.image_channels, cfg.image_size, cfg.image_size):
             raise ValueError(f"frames must be (B, n, {cfg.image_channels}, {cfg.image_size}, "
                              f"{cfg.image_size}), got {tuple(frames.shape)}")
+        b, n = frames.shape[:2]
         if poses.shape != (b, c + h, cfg.pose_dim):
             raise ValueError(f"poses must be (B={b}, {c + h}, {cfg.pose_dim}), got {tuple(poses.shape)}")
         need = c + h - 1 if teacher_forcing else c

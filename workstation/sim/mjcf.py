@@ -5,11 +5,13 @@ any more, a 1-D ``flexcomp`` is the rod; rod bending elasticity needs
 ``integrator="discrete"``; flexcomp vertex bodies carry their own mass, so a
 berry's weight must go into the last vertex *body* (a geom's mass is lost).
 
-Constraint softness (why these numbers): with the default edge constraint a
-25 g berry stretched the rod by >10 % and the rod passed through the finger.
-Edge equality ``solref = dt/4`` with ``solimp 0.999 0.9999 0.001`` keeps the rod
-inextensible to <0.1 %; contacts with ``solref = 2 dt`` and ``solimp 0.95 0.99
-0.0005`` stop a stem from tunnelling through the 2 mm tip at push speeds.
+Constraint softness (why these numbers): with MuJoCo's default edge softness a
+bare 15 cm rod stretched by 16 % under its own 3 g (measured), and the team's
+probe saw rods pass through the finger with default contact softness. Edge
+equality ``solref = dt/4`` with ``solimp 0.999 0.9999 0.001`` keeps the rod's
+length to < 0.01 % through a push; contacts with ``solref = 2 dt`` and
+``solimp 0.95 0.99 0.0005`` penetrate ~0.13 mm at 1 ms and do not let a stem
+through the 2 mm tip.
 """
 
 from __future__ import annotations

@@ -16,9 +16,10 @@ Model, in the finger frame F (origin at the base, +X to the tip, membrane on +Y)
   along +X, image up = F's +Y (the membrane's contact line is the vertical
   line above the image centre), image right = F's +Z. Its lens maps the angle
   off the axis theta to an image radius ``rho = R (theta / theta_max) ** gamma``.
-  ``gamma < 1`` is a wide, centre-magnifying lens (like the short fisheye
-  modules these fingers use); far rows still come out small and near the
-  centre, but stay a few pixels apart after the 64 x 64 resize of the models.
+  ``gamma < 1`` is a wide, centre-magnifying lens: a choice of this
+  simulation (an equidistant fisheye, gamma = 1, squeezes the tip half of
+  the finger into the central 6 px of the models' 64 x 64 input). Far rows
+  still come out small and near the centre, and stay a few pixels apart.
 - A contact (point, normal force, shear force on the membrane) indents the
   membrane with a Gaussian footprint: the markers near it move towards the
   axis by ``force / stiffness`` and along the shear by ``shear / shear
@@ -42,7 +43,7 @@ from workstation.geometry import BASE_RADIUS_M, FINGER_LENGTH_M, TIP_RADIUS_M
 Array = npt.NDArray[np.float64]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays
 class MembraneContact:
     """One contact on the membrane, all in F."""
 
@@ -67,6 +68,7 @@ class RendererConfig:
     camera_setback_m: float = 0.004  # camera behind the membrane's base, on the axis
     lens_gamma: float = 0.55  # rho ~ theta ** gamma (1 = equidistant fisheye)
     image_radius_px: float = 116.0  # rho of the base ring (theta_max); fits the 240 px crop
+    # A soft membrane: the 0.05-0.3 N a hanging stem pushes back with indents it by 1-3 mm.
     stiffness_n_m: float = 50.0  # normal force per metre of indentation at the contact centre
     shear_stiffness_n_m: float = 40.0  # tangential force per metre of marker shear
     max_indent_m: float = 0.003  # the membrane bottoms out on the core

@@ -66,7 +66,9 @@ class SceneConfig:
     stem_radius_m: float = 0.001  # rod radius: collision and bending (I = pi r^4 / 4)
     stem_young_pa_range: tuple[float, float] = (2.0e7, 1.0e8)  # Young's modulus E
     stem_length_m_range: tuple[float, float] = (0.12, 0.16)  # pin to berry
-    stem_mass_kg: float = 0.002  # whole rod (a 2 mm stem of that length weighs 0.4-2 g)
+    # Whole rod. Bare 2 mm plant tissue of that length is ~0.5 g; 2 g keeps the berry-to-vertex
+    # mass ratio numerically kind, and the thesis's stalks carried knots.
+    stem_mass_kg: float = 0.002
     stem_segments: int = 14  # rod edges; the clamped-beam test holds within 15 % at this count
     stem_damping: float = 0.002  # rod bending damping (flex elasticity damping, s)
     # Where the finger meets the target stem, measured down from the pin.

@@ -24,7 +24,7 @@ import mujoco
 import numpy as np
 import numpy.typing as npt
 
-from workstation.geometry import FINGER_LENGTH_M, integrate_pose, quat_normalize, quat_to_matrix
+from workstation.geometry import FINGER_LENGTH_M, integrate_pose, quat_to_matrix
 from workstation.sim.mjcf import FINGER_BODY, FINGER_GEOM, build_spec
 from workstation.sim.renderer import MembraneContact, RendererConfig, TactileRenderer
 from workstation.sim.scene import SceneConfig, SceneLayout, sample_layout
@@ -33,10 +33,12 @@ Array = npt.NDArray[np.float64]
 
 LOST_AFTER_S = 0.05  # out of contact this long (after a contact) counts as lost, not a bounce
 MIN_TIMESTEP_S = 0.0005
-MAX_TIMESTEP_S = 0.002  # above this the stiff rod constraints stop holding its length
+# Contact softness scales with the step: penetration 0.13 mm at 1 ms, 0.6 mm at 3 ms, 1 mm at 4 ms
+# (half the tip radius). 2 ms is the coarsest step the physics tests are run at.
+MAX_TIMESTEP_S = 0.002
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: compare fields, not objects
 class ContactTruth:
     """Ground truth of the finger's contacts after the latest step."""
 
@@ -49,7 +51,7 @@ class ContactTruth:
     contacts: tuple[MembraneContact, ...] = field(default=(), repr=False)  # what the renderer draws
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class SimState:
     """A snapshot to roll the world forward and come back (``SimWorld.set_state``)."""
 
@@ -242,7 +244,7 @@ class SimWorld:
             raise ValueError(f"state is for another model: {state.physics.shape} != ({self._state_size},)")
         mujoco.mj_setState(self.model, self.data, state.physics, self._state_spec)
         self._pos = state.position_m.copy()
-        self._quat = quat_normalize(state.orientation_xyzw)
+        self._quat = state.orientation_xyzw.copy()  # bit for bit: renormalising would drift
         self._steps = state.steps
         self._ever = state.ever_in_contact
         self._out_s = state.out_of_contact_s

@@ -1,0 +1,68 @@
+"""Training: a few steps reduce the loss; checkpoints, resume and the records it writes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from workstation.data.synthetic import write_dataset
+from workstation.learning.train import TrainConfig, train
+from workstation.models.folder import load_clm, load_tfm
+
+SMALL_TFM = {"enc_channels": [8, 16], "dec_channels": 8}  # same structure, a fraction of the compute
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_dataset(tmp_path_factory.mktemp("train-data"), episodes=4, frames=24)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> None:
+    torch.set_num_threads(1)
+
+
+def test_a_few_steps_reduce_the_loss_and_write_the_folder(data: Path, tmp_path: Path) -> None:
+    out = tmp_path / "model"
+    cfg = TrainConfig(model="tfm", epochs=3, batch_size=2, lr=3e-3, stride=3, val_fraction=0.25,
+                      progress=False, threads=1)
+    rec = train(data, out, cfg, model_config=SMALL_TFM)
+    losses = [e["train_loss"] for e in rec["history"]]
+    assert losses[-1] < losses[0]
+    assert rec["history"][-1]["val_loss"] < rec["history"][0]["val_loss"]
+    tfm, scaler = load_tfm(out)  # loads on its own, fp16 weights back as fp32
+    assert tfm.config.enc_channels == (8, 16) and scaler.dim == 6
+    doc = json.loads((out / "training.json").read_text())["tfm"]
+    for key in ("data_seed", "code_commit", "epochs", "wall_s", "seconds_per_epoch", "final", "split"):
+        assert key in doc
+    assert doc["epochs"] == 3 and set(doc["split"]["train"]).isdisjoint(doc["split"]["val"])
+    assert (out / "loss_curve_tfm.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_resume_continues_the_history(data: Path, tmp_path: Path) -> None:
+    out = tmp_path / "model"
+    base = dict(model="tfm", batch_size=2, lr=1e-3, stride=6, val_fraction=0.25, progress=False)
+    first = train(data, out, TrainConfig(epochs=1, **base), model_config=SMALL_TFM)  # type: ignore[arg-type]
+    resumed = train(data, out, TrainConfig(epochs=2, **base), resume=True,  # type: ignore[arg-type]
+                    model_config=SMALL_TFM)
+    assert [e["epoch"] for e in resumed["history"]] == [1, 2]
+    assert resumed["history"][0] == first["history"][0]
+
+
+def test_clm_learns_the_location(data: Path, tmp_path: Path) -> None:
+    out = tmp_path / "model"
+    cfg = TrainConfig(model="clm", epochs=6, batch_size=8, lr=1e-3, val_fraction=0.2, progress=False)
+    rec = train(data, out, cfg)
+    hist = rec["history"]
+    assert hist[-1]["val_loss"] < hist[0]["val_loss"]
+    load_clm(out)
+
+
+def test_bad_config_is_refused() -> None:
+    with pytest.raises(ValueError, match="lr"):
+        TrainConfig(model="tfm", lr=-1.0)
+    with pytest.raises(ValueError, match="model"):
+        TrainConfig(model="gan")

@@ -1,0 +1,208 @@
+"""The CLM calibration set (thesis 4.3): a rod pressed onto the finger at 10 locations
+5 mm apart along the axis, 1 mm deeper at each press.
+
+``--backend sim`` generates it with the tactile renderer directly
+(``workstation.sim.renderer.TactileRenderer``), not the MuJoCo world: the world's
+stems are hanging, flexible rods that swing away when pressed, and it has no
+rigid rod to press with. A press of depth d at location x puts one contact on the
+membrane's contact line (the top of the half cone, where pushed stems touch) at
+s = x / finger length, with the normal force that indents the membrane by d
+(renderer stiffness x d; the renderer caps the indentation where the membrane
+bottoms out). Each press is rendered ``frames_per_press`` times with different
+sensor-noise frames and a few renderer seeds (different noise banks), JPEG-encoded
+like the edge agent's frames, and written as ordinary episodes (``kind:
+"calibration"``) whose ground truth carries s: one episode per renderer seed, its
+first frames without contact (the CLM's reference).
+
+``--backend live`` drives a real robot through the same procedure with the
+bridge's ``push`` queryable: at each location it makes ``depths`` linear pushes
+of ``step_mm`` into the rod, records frames while holding, labels them with the
+location, then backs off; between locations the operator moves the rod
+``spacing_mm`` along the finger (the bridge's pushes move along base Y only) and
+presses Enter.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from protocol.clock import wall_ns
+from protocol.images import encode_jpeg
+from protocol.messages import TactileFrame
+from workstation.data.episode import EpisodeWriter
+from workstation.data.recorder import software_version
+from workstation.geometry import BASE_RADIUS_M, FINGER_LENGTH_M, TIP_RADIUS_M
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    locations: int = 10  # rod locations along the finger axis (thesis: 10)
+    spacing_mm: float = 5.0  # between locations (thesis: 5 mm), centred on the finger's middle
+    depths: int = 15  # presses per location (thesis: 150 samples / 10 locations)
+    step_mm: float = 1.0  # each press 1 mm deeper than the last (thesis)
+    frames_per_press: int = 2  # noise-independent renders of each press (sim)
+    reference_frames: int = 4  # no-contact frames at the start of each episode
+    renderer_seeds: int = 3  # sim: one episode per renderer seed (different noise banks)
+    # sim: a random tangential force within the friction cone (|shear| <= ratio x normal), as a
+    # stem dragged along the membrane exerts; 0 gives the thesis's pure presses.
+    shear_ratio: float = 0.5
+    jpeg_quality: int = 90  # as the edge agent encodes
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.locations <= 50 or not 1 <= self.depths <= 100:
+            raise ValueError(f"locations must be 1..50 and depths 1..100, got {self.locations}, {self.depths}")
+        span = (self.locations - 1) * self.spacing_mm
+        if not (self.spacing_mm > 0 and span < FINGER_LENGTH_M * 1000):
+            raise ValueError(f"{self.locations} locations {self.spacing_mm} mm apart do not fit on the "
+                             f"{FINGER_LENGTH_M * 1000:.0f} mm finger")
+        if not 0.0 <= self.shear_ratio <= 2.0:
+            raise ValueError(f"shear_ratio must be in [0, 2], got {self.shear_ratio}")
+        if not self.step_mm > 0 or self.frames_per_press < 1 or self.reference_frames < 1 \
+                or self.renderer_seeds < 1:
+            raise ValueError("step_mm must be > 0; frames_per_press, reference_frames, renderer_seeds >= 1")
+
+    def locations_s(self) -> list[float]:
+        mid = FINGER_LENGTH_M * 1000 / 2
+        first = mid - (self.locations - 1) * self.spacing_mm / 2
+        return [(first + i * self.spacing_mm) / (FINGER_LENGTH_M * 1000) for i in range(self.locations)]
+
+
+def generate_sim(out: Path, cfg: CalibrationConfig, seed: int, finger_id: str = "finger0") -> list[Path]:
+    """Render the calibration presses into episodes under ``out``; returns their folders."""
+    from workstation.sim.renderer import MembraneContact, TactileRenderer
+
+    folders = []
+    for r in range(cfg.renderer_seeds):
+        render_seed = seed * 1000 + r
+        renderer = TactileRenderer(seed=render_seed)
+        rng = np.random.default_rng([seed, r, 0xCA1])
+        stiffness = renderer.config.stiffness_n_m
+        folder = out / f"calib-{seed:03d}-{r:02d}"
+        epoch = wall_ns()
+        meta = {"kind": "calibration", "backend": "sim", "generator": "renderer", "seed": seed,
+                "renderer_seed": render_seed, "finger_id": finger_id, "controller": "none",
+                "software_version": software_version(), "calibration": cfg.__dict__,
+                "locations_s": cfg.locations_s()}
+        with EpisodeWriter(folder, meta) as w:
+            frame_i = 0
+
+            def emit(contacts: list[Any], s: float | None, force: float, depth_m: float) -> None:
+                nonlocal frame_i
+                image = renderer.render(contacts, frame_index=frame_i * 17)
+                stamp = epoch + frame_i * 16_666_667
+                msg = TactileFrame(finger_id=finger_id, seq=frame_i, capture_mono_ns=frame_i * 16_666_667,
+                                   capture_wall_ns=stamp, publish_wall_ns=stamp, encoding="jpeg",
+                                   width=int(image.shape[1]), height=int(image.shape[0]),
+                                   data=encode_jpeg(image, cfg.jpeg_quality))
+                w.frame(msg.encode(), stamp)
+                w.truth({"seq": frame_i, "sim_time_ns": frame_i * 16_666_667, "stamp_wall_ns": stamp,
+                         "in_contact": s is not None, "contact_s": s, "normal_force_n": force,
+                         "contact_lost": False, "push_id": 0, "depth_m": depth_m})
+                frame_i += 1
+
+            for _ in range(cfg.reference_frames):
+                emit([], None, 0.0, 0.0)
+            for s in cfg.locations_s():
+                radius = BASE_RADIUS_M + (TIP_RADIUS_M - BASE_RADIUS_M) * s
+                point = np.array([s * FINGER_LENGTH_M, radius, 0.0])
+                for j in range(1, cfg.depths + 1):
+                    depth = j * cfg.step_mm / 1000.0
+                    force = stiffness * depth
+                    for _ in range(cfg.frames_per_press):
+                        # Tangential: along the axis (sliding) and round the arc (F's Z).
+                        shear = np.array([rng.uniform(-1, 1), 0.0, rng.uniform(-1, 1)]) * cfg.shear_ratio * force
+                        contact = MembraneContact(point_F=point, normal_force_n=force, shear_F=shear)
+                        emit([contact], float(s), force, depth)
+        folders.append(folder)
+    return folders
+
+
+def run_calibration(args: argparse.Namespace, stop: threading.Event) -> int:
+    from protocol.settings import ConfigError
+
+    try:
+        cfg = CalibrationConfig(locations=args.locations, spacing_mm=args.spacing_mm, depths=args.depths,
+                                step_mm=args.step_mm, jpeg_quality=args.jpeg_quality,
+                                frames_per_press=args.frames_per_press, shear_ratio=args.shear_ratio)
+    except ValueError as exc:
+        raise ConfigError(f"record --calibration: {exc}") from None
+    if args.backend == "sim":
+        folders = generate_sim(args.out, cfg, args.seed, args.finger_id)
+        log.info("calibration set: %d episodes of %d locations x %d presses in %s", len(folders),
+                 cfg.locations, cfg.depths, args.out)
+        return 0
+    return _run_live(args, cfg, stop)
+
+
+def _run_live(args: argparse.Namespace, cfg: CalibrationConfig, stop: threading.Event) -> int:
+    """Real finger: presses by the bridge's push queryable, the operator moves the rod between locations."""
+    from protocol.messages import PushSpec
+    from protocol.transport import open_session, settings_from_args
+    from workstation.data.recorder import LiveRecorder
+
+    press = PushSpec("linear", cfg.step_mm / 1000.0, 0.5, 1)
+    hold_s = 0.3
+    with open_session(settings_from_args(args)) as session:
+        rec = LiveRecorder(session, args.finger_id, args.robot_id)
+        try:
+            for i, s in enumerate(cfg.locations_s()):
+                if stop.is_set():
+                    break
+                input(f"location {i + 1}/{cfg.locations}: put the rod at {s * FINGER_LENGTH_M * 1000:.1f} mm "
+                      "from the finger base, just touching the membrane, then press Enter ")
+                meta = {"kind": "calibration", "backend": "live", "seed": args.seed, "finger_id": args.finger_id,
+                        "robot_id": args.robot_id, "software_version": software_version(),
+                        "calibration": cfg.__dict__, "location_s": s, "controller": "none"}
+                folder = args.out / f"calib-live-{i:02d}"
+                labels: list[dict[str, Any]] = []
+                writer_meta = _press_location(rec, folder, meta, press, cfg, hold_s, s, labels, stop)
+                log.info("location %d: %s", i + 1, writer_meta.get("status"))
+        finally:
+            rec.close()
+    return 0
+
+
+def _press_location(rec: Any, folder: Path, meta: dict[str, Any], press: Any, cfg: CalibrationConfig,
+                    hold_s: float, s: float, labels: list[dict[str, Any]],
+                    stop: threading.Event) -> dict[str, Any]:
+    from protocol.messages import PushSpec
+
+    writer = EpisodeWriter(folder, meta)
+    c = rec.counters
+    with c.lock:
+        rec._writer = writer  # the recorder writes frames and states into this episode
+    status = "complete"
+    try:
+        time.sleep(hold_s)  # reference frames, no contact yet
+        for j in range(1, cfg.depths + 1):
+            if stop.is_set():
+                status = "interrupted"
+                break
+            reply = rec.request_push(press)
+            if not reply.accepted:
+                raise RuntimeError(f"bridge rejected press {j}: {reply.reason}")
+            deadline = time.monotonic() + 10.0
+            while reply.push_id not in c.push_done and time.monotonic() < deadline:
+                stop.wait(0.02)
+            t0 = wall_ns()
+            stop.wait(hold_s)
+            # Frames captured while holding at this depth carry the location as their label.
+            writer.truth({"label_from_wall_ns": t0, "label_to_wall_ns": wall_ns(), "in_contact": True,
+                          "contact_s": s, "depth_m": j * cfg.step_mm / 1000.0, "normal_force_n": 0.0})
+        back = PushSpec("linear", cfg.depths * cfg.step_mm / 1000.0, 1.0, -1)
+        rec.request_push(back)
+    finally:
+        with c.lock:
+            rec._writer = None
+        writer.finish(status)
+    return writer.meta
