@@ -55,3 +55,20 @@ def test_a_child_that_ignores_sigterm_is_killed_by_its_pid(tmp_path: Path) -> No
     assert p.killed
     assert list(codes.values()) == [-9]
     assert not psutil.pid_exists(p.pid or -1) or psutil.Process(p.pid).status() == psutil.STATUS_ZOMBIE
+
+
+def test_push_scoring_pairs_truth_with_the_nearest_telemetry() -> None:
+    from workstation.demo.demo import PushRecord, _result
+
+    rec = PushRecord("pd", 1, 1, push_id=1, start_wall_ns=1_000_000_000)
+    period = round(1e9 / 60)
+    for k in range(30):
+        ns = rec.start_wall_ns + k * period
+        rec.frames.append((ns, 0.5 + 0.01 * k if k >= 5 else None))
+        if k % 3:  # telemetry mapped 2 ms off the sim's stamp; every third frame has none
+            rec.actions[ns + 2_000_000] = 0.1 * k
+            rec.s_est[ns + 2_000_000] = 0.5
+    r = _result(rec, seed=3, direction=1, scene="single")
+    assert r.action_rad_s[1] == 0.1 and r.action_rad_s[3] == r.action_rad_s[2] == 0.2  # held when missing
+    assert r.metrics.first_contact_s == 5 * period / 1e9
+    assert r.metrics.max_disp > 0.2 and r.metrics.action_integral > 0.0

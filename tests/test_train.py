@@ -61,6 +61,18 @@ def test_clm_learns_the_location(data: Path, tmp_path: Path) -> None:
     load_clm(out)
 
 
+def test_warm_up_trains_a_short_rollout_and_keeps_the_full_horizon(data: Path, tmp_path: Path) -> None:
+    out = tmp_path / "model"
+    cfg = TrainConfig(model="tfm", epochs=2, batch_size=2, lr=3e-3, stride=6, val_fraction=0.25,
+                      warmup_epochs=1, warmup_horizon=1, progress=False)
+    rec = train(data, out, cfg, model_config=SMALL_TFM)
+    h = rec["history"]
+    # Validation always scores the full horizon; the warm-up epoch's steps are the cheaper ones.
+    assert h[1]["val_loss"] < h[0]["val_loss"] or h[0]["epoch_s"] < h[1]["epoch_s"]
+    tfm, _ = load_tfm(out)
+    assert tfm.config.horizon == 10
+
+
 def test_bad_config_is_refused() -> None:
     with pytest.raises(ValueError, match="lr"):
         TrainConfig(model="tfm", lr=-1.0)

@@ -25,8 +25,13 @@ speed, without changing what is computed:
   encoded, so a step encodes only the newest frame (cache misses, e.g. the first step or a
   skipped frame, are encoded by a separate encoder graph, giving the same values).
 
-Exported files are cached under ``$TFM_CACHE_DIR`` (default ``~/.cache/tactile-pushing``),
-keyed by the weights' digest and this module's export format, never in the repository.
+Measured, these exact rearrangements buy little (OpenVINO already drops a naive graph's dead
+iterations; the two ConvLSTM convolutions are the cost): see docs/models.md. ``carry_state``
+(off by default) is the option that saves a third of the iterations and changes the method.
+
+Each graph is exported and compiled on first use (``warm_up()`` does it up front); files are
+cached under ``$TFM_CACHE_DIR`` (default ``~/.cache/tactile-pushing``), keyed by the weights'
+digest and this module's export format, never in the repository.
 """
 
 from __future__ import annotations
@@ -423,6 +428,8 @@ class _EncodingCache:
         return None
 
     def put(self, frame: F32, enc: F32) -> None:
+        if self._items and np.array_equal(self._items[-1][0], frame):
+            return  # predict() and step() on the same window: keep one entry
         self._items.append((frame.copy(), enc))
 
 
@@ -455,7 +462,7 @@ class ExportedPredictor:
         self._engines: dict[str, _Engine] = {}
         cfg = bundle.tfm_config
         self._c, self._h = cfg.context, cfg.horizon
-        self.cache = _EncodingCache(size=cfg.context + 2)
+        self.cache = _EncodingCache(size=2 * cfg.context)
         # carry_state: see _StreamGraph. Off by default because it changes the method.
         self.carry_state = carry_state
         self._carried: list[F32] | None = None

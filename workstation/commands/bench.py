@@ -206,7 +206,11 @@ def run_bench(cfg: BenchConfig) -> dict[str, Any]:
         j = i % (len(images) - c)
         return images[j:j + c], poses_all[j:j + c + h]
 
-    f2c, f2c_desc, predicted = _frame_to_command(bundle, predictor)
+    # The frame-to-command path gets its own predictor: it sees a different frame stream, and
+    # sharing one would thrash the context-encoding cache (and break carry_state's continuity).
+    f2c_predictor = make_predictor(bundle, predictor.backend, precision=cfg.precision, threads=threads,
+                                   cache_dir=cfg.cache_dir, carry_state=cfg.carry_state)
+    f2c, f2c_desc, predicted = _frame_to_command(bundle, f2c_predictor)
     free = 8
     for data in stream[:free]:  # no-contact frames: the controller's reference
         f2c(data)
@@ -284,6 +288,9 @@ def run_bench(cfg: BenchConfig) -> dict[str, Any]:
         "speedup_vs_eager": round(statistics.median(eager_ms) / statistics.median(step_ms), 2),
         "frame_to_command_path": f2c_desc,
         "frame_to_command_steps_with_prediction": predicted(),
+        "context_cache": {"hits": getattr(getattr(predictor, "cache", None), "hits", None),
+                          "misses": getattr(getattr(predictor, "cache", None), "misses", None)},
+        "carry_state_resets": getattr(predictor, "resets", None) if cfg.carry_state else None,
         "timer_floor_ms": summary(floor_ms) if floor_ms else None,
         "setup_s": round(setup_s, 2),
         # Other processes on the same cores stretch every figure: the 1-minute load average

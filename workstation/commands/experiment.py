@@ -81,14 +81,15 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--bench-json", type=Path, metavar="FILE",
                    help="take the modelled latencies from a `tfm-workstation bench --json` file")
     p.add_argument("--config", type=Path, metavar="FILE",
-                   help="TOML with [experiment], [controller] and [contact] tables")
+                   help="TOML with [experiment], [controller] and [contact] tables, laid over the "
+                        "tuned gains of workstation/experiment/tuned.toml")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=main)
 
 
 def main(args: argparse.Namespace) -> int:
     from protocol.settings import load_section
-    from workstation.control.config import load_control_config
+    from workstation.experiment.gains import control_configs
     from workstation.experiment.config import ExperimentConfig, with_bench_latency
     from workstation.experiment.experiment import FULL, QUICK, RerunTrials, run_trials
     from workstation.experiment.plots import write_plots
@@ -113,7 +114,7 @@ def main(args: argparse.Namespace) -> int:
         raise ConfigError(f"[experiment]: {exc}") from None
     if args.bench_json is not None:
         cfg = with_bench_latency(cfg, args.bench_json)
-    controller_cfg, contact_cfg = load_control_config(args.config)
+    controller_cfg, contact_cfg = control_configs(args.config)
 
     models = None
     needs_clm = cfg.s_t_source == "clm" and any(c != "open-loop" for c in controllers)

@@ -46,6 +46,8 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--frames-per-press", type=int, default=2, help="calibration (sim): renders per press")
     p.add_argument("--shear-ratio", type=float, default=0.5,
                    help="calibration (sim): random tangential force up to this x normal (0: pure presses)")
+    p.add_argument("--distractor-fraction", type=float, default=0.5,
+                   help="calibration (sim): share of presses with a second, lighter contact (0: none)")
     p.add_argument("--finger-id", default="finger0")
     p.add_argument("--robot-id", default="panda0")
     p.add_argument("--jpeg-quality", type=int, default=90, help="sim: JPEG quality (edge agent default 90)")
@@ -169,9 +171,9 @@ def _run_live(args: argparse.Namespace, stop: threading.Event) -> int:
                             "rise_m": push.rise_m, "roll_rad": push.roll_rad},
                         "trajectory": push.trajectory if push else None}
 
-                def tick() -> None:
+                def tick(done: int = frames) -> None:
                     c = rec.counters
-                    bar.set_postfix(frames=frames + c.frames, states=c.states, drops=c.drops, refresh=False)
+                    bar.set_postfix(frames=done + c.frames, states=c.states, drops=c.drops, refresh=False)
                     bar.refresh()
 
                 out_meta = rec.record_episode(args.out / f"ep-{first + i:05d}", meta, push, args.duration_s,

@@ -42,6 +42,9 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--max-val-windows", type=int, default=0, help="TFM: validation subset (0: all)")
     p.add_argument("--no-identity-init", action="store_true",
                    help="TFM: plain random init of the skip conv (default: pass-through of the frame)")
+    p.add_argument("--warmup-epochs", type=int, default=0,
+                   help="TFM: first epochs roll out only --warmup-horizon frames (cheap steps)")
+    p.add_argument("--warmup-horizon", type=int, default=1, help="TFM: warm-up rollout length (default 1)")
     p.add_argument("--teacher-forcing", action="store_true", help="TFM: true frames after the context")
     p.add_argument("--bf16", action="store_true", help="bf16 autocast")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
@@ -63,7 +66,8 @@ def run(args: argparse.Namespace) -> int:
                           clip_norm=args.clip_norm, seed=args.seed, val_fraction=args.val_fraction,
                           stride=args.stride, contact_only=args.contact_only,
                           max_train_windows=args.max_train_windows, max_val_windows=args.max_val_windows,
-                          identity_skip_init=not args.no_identity_init, bf16=args.bf16, device=args.device,
+                          identity_skip_init=not args.no_identity_init, warmup_epochs=args.warmup_epochs,
+                          warmup_horizon=args.warmup_horizon, bf16=args.bf16, device=args.device,
                           threads=args.threads, teacher_forcing=args.teacher_forcing,
                           fp16_weights=not args.fp32_weights, progress=not args.no_progress)
     except ValueError as exc:

@@ -56,15 +56,26 @@ class CalibrationConfig:
     # sim: a random tangential force within the friction cone (|shear| <= ratio x normal), as a
     # stem dragged along the membrane exerts; 0 gives the thesis's pure presses.
     shear_ratio: float = 0.5
+    # sim: share of presses with a second, lighter contact elsewhere on the finger (a neighbour
+    # stem of a cluster); the label stays the rod's location. 0 gives the thesis's single presses.
+    distractor_fraction: float = 0.5
+    distractor_force_ratio: tuple[float, float] = (0.2, 0.7)  # its force / the rod's
+    distractor_min_gap_mm: float = 10.0  # at least this far along the axis from the rod
     jpeg_quality: int = 90  # as the edge agent encodes
 
     def __post_init__(self) -> None:
         if not 1 <= self.locations <= 50 or not 1 <= self.depths <= 100:
-            raise ValueError(f"locations must be 1..50 and depths 1..100, got {self.locations}, {self.depths}")
+            raise ValueError(f"locations must be 1..50 and depths 1..100, "
+                             f"got {self.locations}, {self.depths}")
         span = (self.locations - 1) * self.spacing_mm
         if not (self.spacing_mm > 0 and span < FINGER_LENGTH_M * 1000):
             raise ValueError(f"{self.locations} locations {self.spacing_mm} mm apart do not fit on the "
                              f"{FINGER_LENGTH_M * 1000:.0f} mm finger")
+        if not 0.0 <= self.distractor_fraction <= 1.0:
+            raise ValueError(f"distractor_fraction must be in [0, 1], got {self.distractor_fraction}")
+        lo, hi = self.distractor_force_ratio
+        if not 0.0 < lo <= hi < 1.0:
+            raise ValueError(f"distractor_force_ratio must be (lo, hi) with 0 < lo <= hi < 1, got {(lo, hi)}")
         if not 0.0 <= self.shear_ratio <= 2.0:
             raise ValueError(f"shear_ratio must be in [0, 2], got {self.shear_ratio}")
         if not self.step_mm > 0 or self.frames_per_press < 1 or self.reference_frames < 1 \
@@ -96,7 +107,8 @@ def generate_sim(out: Path, cfg: CalibrationConfig, seed: int, finger_id: str = 
         with EpisodeWriter(folder, meta) as w:
             frame_i = 0
 
-            def emit(contacts: list[Any], s: float | None, force: float, depth_m: float) -> None:
+            def emit(contacts: list[Any], s: float | None, force: float, depth_m: float,
+                     renderer: Any = renderer, epoch: int = epoch, w: EpisodeWriter = w) -> None:
                 nonlocal frame_i
                 image = renderer.render(contacts, frame_index=frame_i * 17)
                 stamp = epoch + frame_i * 16_666_667
@@ -120,11 +132,27 @@ def generate_sim(out: Path, cfg: CalibrationConfig, seed: int, finger_id: str = 
                     force = stiffness * depth
                     for _ in range(cfg.frames_per_press):
                         # Tangential: along the axis (sliding) and round the arc (F's Z).
-                        shear = np.array([rng.uniform(-1, 1), 0.0, rng.uniform(-1, 1)]) * cfg.shear_ratio * force
-                        contact = MembraneContact(point_F=point, normal_force_n=force, shear_F=shear)
-                        emit([contact], float(s), force, depth)
+                        shear = np.array([rng.uniform(-1, 1), 0.0, rng.uniform(-1, 1)])
+                        shear *= cfg.shear_ratio * force
+                        contacts = [MembraneContact(point_F=point, normal_force_n=force, shear_F=shear)]
+                        if rng.random() < cfg.distractor_fraction:
+                            contacts.append(_distractor(rng, cfg, s, force))
+                        emit(contacts, float(s), force, depth)
         folders.append(folder)
     return folders
+
+
+def _distractor(rng: np.random.Generator, cfg: CalibrationConfig, s: float, force: float) -> Any:
+    """A lighter contact at least ``distractor_min_gap_mm`` from the rod, on the contact line."""
+    from workstation.sim.renderer import MembraneContact
+
+    gap = cfg.distractor_min_gap_mm / (FINGER_LENGTH_M * 1000)
+    choices = [x for x in np.linspace(0.05, 0.98, 94) if abs(x - s) >= gap]
+    x = float(rng.choice(choices))
+    radius = BASE_RADIUS_M + (TIP_RADIUS_M - BASE_RADIUS_M) * x
+    ratio = float(rng.uniform(*cfg.distractor_force_ratio))
+    return MembraneContact(point_F=np.array([x * FINGER_LENGTH_M, radius, 0.0]), normal_force_n=ratio * force,
+                           shear_F=np.zeros(3))
 
 
 def run_calibration(args: argparse.Namespace, stop: threading.Event) -> int:
@@ -133,7 +161,8 @@ def run_calibration(args: argparse.Namespace, stop: threading.Event) -> int:
     try:
         cfg = CalibrationConfig(locations=args.locations, spacing_mm=args.spacing_mm, depths=args.depths,
                                 step_mm=args.step_mm, jpeg_quality=args.jpeg_quality,
-                                frames_per_press=args.frames_per_press, shear_ratio=args.shear_ratio)
+                                frames_per_press=args.frames_per_press, shear_ratio=args.shear_ratio,
+                                distractor_fraction=args.distractor_fraction)
     except ValueError as exc:
         raise ConfigError(f"record --calibration: {exc}") from None
     if args.backend == "sim":
@@ -160,7 +189,8 @@ def _run_live(args: argparse.Namespace, cfg: CalibrationConfig, stop: threading.
                     break
                 input(f"location {i + 1}/{cfg.locations}: put the rod at {s * FINGER_LENGTH_M * 1000:.1f} mm "
                       "from the finger base, just touching the membrane, then press Enter ")
-                meta = {"kind": "calibration", "backend": "live", "seed": args.seed, "finger_id": args.finger_id,
+                meta = {"kind": "calibration", "backend": "live", "seed": args.seed,
+                        "finger_id": args.finger_id,
                         "robot_id": args.robot_id, "software_version": software_version(),
                         "calibration": cfg.__dict__, "location_s": s, "controller": "none"}
                 folder = args.out / f"calib-live-{i:02d}"

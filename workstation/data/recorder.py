@@ -20,8 +20,7 @@ from typing import Any
 
 import zenoh
 
-from protocol import ClockProbe, ClockReply, ControlTelemetry, DecodeError, FingerStatus, decode
-from protocol import keys
+from protocol import ClockProbe, ClockReply, ControlTelemetry, DecodeError, FingerStatus, decode, keys
 from protocol.clock import ClockSample, OffsetEstimator, wall_ns
 from protocol.messages import PushReply, PushRequest, PushSpec, RobotState, SimCameraFrame, TactileFrame
 from protocol.transport import query

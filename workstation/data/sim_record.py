@@ -149,6 +149,10 @@ def plan_episode(cfg: SimRecordConfig, seed: int, index: int) -> EpisodePlan:
                        yaw_weights=tuple(float(w) for w in weights))
 
 
+def _v3(v: Any) -> tuple[float, float, float]:
+    return float(v[0]), float(v[1]), float(v[2])
+
+
 @dataclass
 class EpisodeStats:
     frames: int = 0
@@ -219,7 +223,7 @@ def record_sim_episode(folder: Path, plan: EpisodePlan, cfg: SimRecordConfig, se
                 # about the current contact point (the middle of the finger without one).
                 if motion.phase == "pushing":
                     rate = plan.yaw_rate(motion.push_t_s, plan.push.duration_s)
-                    pivot = float(min(max(truth.s, 0.0), 1.0)) if truth.in_contact else 0.5
+                    pivot = float(min(max(truth.s, 0.0), 1.0)) if truth.s is not None else 0.5
                     watchdog.submit(YawCommand(robot_id=cfg.robot_id, seq=cmd_seq, stamp_wall_ns=stamp,
                                                yaw_rate_rad_s=rate, pivot=pivot,
                                                valid_for_ms=cfg.yaw_valid_for_ms, frame_seq=stats.frames - 1,
@@ -228,12 +232,13 @@ def record_sim_episode(folder: Path, plan: EpisodePlan, cfg: SimRecordConfig, se
                 if on_frame:
                     on_frame(stats)
             out = motion.step(np.asarray(quat, float), epoch_ns + sim_ns)
+            euler = quat_to_euler_zyx(quat)
             state = RobotState(robot_id=cfg.robot_id, seq=k, stamp_wall_ns=epoch_ns + sim_ns,
-                               stamp_mono_ns=sim_ns, position_m=tuple(float(v) for v in pos),
-                               orientation_xyzw=tuple(float(v) for v in quat),
-                               euler_zyx_rad=tuple(float(v) for v in quat_to_euler_zyx(quat)),
-                               linear_velocity_m_s=tuple(float(v) for v in out.linear_m_s),
-                               angular_velocity_rad_s=tuple(float(v) for v in out.angular_rad_s),
+                               stamp_mono_ns=sim_ns, position_m=_v3(pos),
+                               orientation_xyzw=(float(quat[0]), float(quat[1]), float(quat[2]),
+                                                 float(quat[3])),
+                               euler_zyx_rad=_v3(euler), linear_velocity_m_s=_v3(out.linear_m_s),
+                               angular_velocity_rad_s=_v3(out.angular_rad_s),
                                push_id=push_id if k >= settle_steps else 0,
                                push_phase=out.phase, push_t_s=float(out.push_t_s),
                                push=plan.push if k >= settle_steps else None,

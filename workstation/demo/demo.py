@@ -246,12 +246,23 @@ def _result(rec: PushRecord, seed: int, direction: int, scene: str) -> TrialResu
     frames = sorted(rec.frames)
     t = [(ns - rec.start_wall_ns) / 1e9 for ns, _ in frames]
     s = [v for _, v in frames]
+    # The controller stamps telemetry with the frame's capture instant mapped onto the
+    # workstation clock (NTP-style, --clock wall), a little off the sim's own stamp: pair
+    # each truth frame with the nearest telemetry within half a frame period.
+    stamps = np.array(sorted(rec.actions), dtype=np.int64)
+    half_frame_ns = 1e9 / 60.0 / 2.0
     actions, last = [], 0.0
     s_est: list[float | None] = []
     for ns, _ in frames:
-        last = rec.actions.get(ns, last)  # a frame without telemetry: the command in force held
-        actions.append(last)
-        s_est.append(rec.s_est.get(ns))
+        est: float | None = None
+        if stamps.size:
+            i = int(np.clip(np.searchsorted(stamps, ns), 1, stamps.size - 1)) if stamps.size > 1 else 0
+            j = min((i - 1, i), key=lambda k: abs(int(stamps[k]) - ns)) if stamps.size > 1 else 0
+            if abs(int(stamps[j]) - ns) <= half_frame_ns:
+                last = rec.actions[int(stamps[j])]
+                est = rec.s_est.get(int(stamps[j]))
+        actions.append(last)  # a frame without telemetry: the command in force held
+        s_est.append(est)
     # Frames that arrived twice at the same stamp (never expected) would break monotonic time.
     keep = [i for i in range(len(t)) if i == 0 or t[i] > t[i - 1]]
     t, s, actions, s_est = ([x[i] for i in keep] for x in (t, s, actions, s_est))  # type: ignore[assignment]

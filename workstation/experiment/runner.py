@@ -35,7 +35,14 @@ from workstation.bridge.limits import Limits
 from workstation.bridge.motion import MotionGenerator, MotionOutput
 from workstation.bridge.watchdog import CommandWatchdog
 from workstation.control.config import ContactConfig, ControllerConfig
-from workstation.control.loop import ControlLoop, FrameInput, Locator, SHatPredictor
+from workstation.control.loop import (
+    ControlLoop,
+    FrameInput,
+    Locator,
+    PredictionRequest,
+    SHatPrediction,
+    SHatPredictor,
+)
 from workstation.experiment.config import ExperimentConfig
 from workstation.experiment.metrics import trial_metrics
 from workstation.experiment.oracle import OracleForwardModel
@@ -130,6 +137,8 @@ def run_trial(spec: TrialSpec, cfg: ExperimentConfig, models: Models | None,
         if models is None or models.s_hat is None:
             raise ValueError("d-FPC needs a model folder (TFM + CLM)")
         s_hat = models.s_hat
+        if cfg.dfpc_anchor == "current" and locator is not None:
+            s_hat = AnchoredSHat(models.s_hat, locator)
     elif spec.controller == "dfpc-oracle":
         s_hat = OracleForwardModel(world, motion, cfg.oracle_horizon or horizon, cfg.frame_rate_hz,
                                    locator, cfg.robot_id)
@@ -207,6 +216,23 @@ def run_trial(spec: TrialSpec, cfg: ExperimentConfig, models: Models | None,
     metrics = trial_metrics(t_s, s_true, actions)
     return TrialResult(spec=spec, metrics=metrics, t_s=t_s, s_true=s_true, action_rad_s=actions,
                        s_est=s_est, latency_ms=latency_ms, measured_ms=measured)
+
+
+class AnchoredSHat:
+    """TFM + CLM predictions shifted so the first predicted step sits at the CLM's s_t."""
+
+    def __init__(self, inner: SHatPredictor, locator: Locator) -> None:
+        self.inner = inner
+        self.locator = locator
+
+    def __call__(self, request: PredictionRequest) -> SHatPrediction:
+        out = self.inner(request)
+        if isinstance(out, SHatPrediction):
+            s_hat, frames = np.asarray(out.s_hat, float), out.frames
+        else:
+            s_hat, frames = np.asarray(out, float), None
+        s_t = float(np.asarray(self.locator.locate(request.frames[-1:], request.reference), float)[0])
+        return SHatPrediction(s_t + (s_hat - s_hat[0]), frames)
 
 
 class TruthLocator:

@@ -94,7 +94,7 @@ def evaluate(model_dir: Path, data: Path, stride: int = 1, batch_size: int = 16,
             with torch.no_grad():
                 for i in range(0, len(rows), 512):
                     x = clm_diffs(fc, rows[i:i + 512], refs[i:i + 512]).to(dev)
-                    errs.append((clm(x).float().cpu().numpy() - s[i:i + 512]))
+                    errs.append(clm(x).float().cpu().numpy() - s[i:i + 512])
             clm_mae = float(np.abs(np.concatenate(errs)).mean())
     result["clm_location_mae"] = clm_mae
     return result

@@ -22,7 +22,7 @@ import random
 import subprocess
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -30,8 +30,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from workstation.models.folder import save_model_folder
 from workstation.data.dataset import FrameCache, WindowDataset, fit_scaler, split_episodes, windows_loader
+from workstation.models.folder import save_model_folder
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +52,8 @@ class TrainConfig:
     max_train_windows: int = 0  # TFM: windows per epoch, drawn afresh each epoch from the pool (0: all)
     max_val_windows: int = 0  # TFM: evenly spaced subset of the validation windows (0: all)
     identity_skip_init: bool = True  # TFM: start the skip conv as a pass-through of the current frame
+    warmup_epochs: int = 0  # TFM: first epochs train a short rollout (cheaper steps: reconstruction first)
+    warmup_horizon: int = 1  # TFM: predicted frames per window during the warm-up epochs
     bf16: bool = False  # bf16 autocast (CPU with AMX or GPU): ~3x faster here
     device: str = "auto"  # auto (cuda if available) | cpu | cuda
     threads: int = 0  # torch CPU threads (0: all cores)
@@ -70,6 +72,8 @@ class TrainConfig:
             raise ValueError(f"clip_norm must be > 0, got {self.clip_norm}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
+        if self.warmup_epochs < 0 or self.warmup_horizon < 1:
+            raise ValueError("warmup_epochs must be >= 0 and warmup_horizon >= 1")
         if self.max_train_windows < 0 or self.max_val_windows < 0 or self.threads < 0:
             raise ValueError("max_train_windows, max_val_windows and threads must be >= 0")
 
@@ -128,6 +132,10 @@ def _load_state(path: Path, model: nn.Module, opt: torch.optim.Optimizer) -> tup
     state = torch.load(path, map_location="cpu", weights_only=True)
     model.load_state_dict(state["model"])
     opt.load_state_dict(state["optimizer"])
+    # The optimiser's moments carry on; the learning rate is this run's (a schedule by resuming).
+    lr = opt.defaults["lr"]
+    for group in opt.param_groups:
+        group["lr"] = lr
     h = state["history"]
     return int(state["epoch"]), History(epochs=list(h["epochs"]), best_val=float(h["best_val"]),
                                         best_epoch=int(h["best_epoch"]), wall_s=float(h["wall_s"]))
@@ -192,13 +200,15 @@ def init_skip_identity(tfm: nn.Module) -> None:
     into learning to draw the membrane from grey.
     """
     conv = tfm.skip
+    assert isinstance(conv, nn.Conv2d)
     with torch.no_grad():
         conv.weight.zero_()  # the decoded part joins in as soon as its weights leave zero
         c = conv.out_channels
         k = conv.kernel_size[0] // 2
         for ch in range(c):
             conv.weight[ch, c + ch, k, k] = SKIP_IDENTITY_GAIN
-        conv.bias.zero_()
+        if conv.bias is not None:
+            conv.bias.zero_()
 
 
 def tfm_step_loss(tfm: nn.Module, frames: Tensor, poses: Tensor, context: int,
@@ -219,7 +229,7 @@ def _run_epoch(step: Callable[[Any], Tensor], loader: Any, train: bool, model: n
             if train:
                 assert opt is not None
                 opt.zero_grad(set_to_none=True)
-                loss.backward()  # type: ignore[no-untyped-call]
+                loss.backward()
                 nn.utils.clip_grad_norm_(model.parameters(), clip)
                 opt.step()
             n = int(batch[0].shape[0])
@@ -307,11 +317,22 @@ def _train_tfm(fc: FrameCache, data: Path, out: Path, cfg: TrainConfig, device: 
         start_epoch, history = _load_state(state_path, model, opt)
         log.info("resumed from %s after epoch %d (best val %.5f)", state_path, start_epoch, history.best_val)
 
+    current = {"epoch": start_epoch}
+
     def step(batch: Any) -> Tensor:
         frames, poses, _ = batch
-        frames, poses = frames.to(device), poses.to(device)
-        with _autocast(device, cfg.bf16):
-            return tfm_step_loss(model, frames, poses, tcfg.context, cfg.teacher_forcing)
+        # Warm-up: the horizon does not change the weights, only how far the rollout runs,
+        # so a short rollout trains the same model at a fraction of the cost per window.
+        h = cfg.warmup_horizon if current["epoch"] <= cfg.warmup_epochs else tcfg.horizon
+        h = min(h, tcfg.horizon)
+        model.config = replace(tcfg, horizon=h)
+        n = tcfg.context + h
+        frames, poses = frames[:, :n].to(device), poses[:, :n].to(device)
+        try:
+            with _autocast(device, cfg.bf16):
+                return tfm_step_loss(model, frames, poses, tcfg.context, cfg.teacher_forcing)
+        finally:
+            model.config = tcfg
 
     def val_step(batch: Any) -> Tensor:
         frames, poses, _ = batch
@@ -319,12 +340,16 @@ def _train_tfm(fc: FrameCache, data: Path, out: Path, cfg: TrainConfig, device: 
         with _autocast(device, cfg.bf16):
             return tfm_step_loss(model, frames, poses, tcfg.context, False)
 
+    sizes = {"split": split.to_json(), "train_windows": min(len(pool), cfg.max_train_windows or len(pool)),
+             "train_pool_windows": len(pool), "val_windows": len(val_ds)}
     for epoch in _bar(range(start_epoch + 1, cfg.epochs + 1), cfg.progress, desc="TFM epochs",
                       unit="epoch", initial=start_epoch, total=cfg.epochs):
         t0 = time.monotonic()
+        current["epoch"] = epoch
         if cfg.max_train_windows and len(pool) > cfg.max_train_windows:
             # A fresh draw from the whole pool each epoch: more variety for the same compute.
-            train_ds.starts = sorted(random.Random(cfg.seed * 1000 + epoch).sample(pool, cfg.max_train_windows))
+            draw = random.Random(cfg.seed * 1000 + epoch)
+            train_ds.starts = sorted(draw.sample(pool, cfg.max_train_windows))
         loader = windows_loader(train_ds, cfg.batch_size, shuffle=True, seed=cfg.seed * 1000 + epoch)
         train_loss = _run_epoch(step, loader, True, model, opt, cfg.clip_norm, cfg.progress, f"train {epoch}")
         t1 = time.monotonic()
@@ -340,11 +365,8 @@ def _train_tfm(fc: FrameCache, data: Path, out: Path, cfg: TrainConfig, device: 
         _save_state(state_path, model, opt, epoch, history)
         log.info("epoch %d: train L1 %.5f, val L1 %.5f, %.0f s train + %.0f s val", epoch, train_loss,
                  val_loss, t1 - t0, t2 - t1)
-        _finish(out, cfg, history, data, {"split": split.to_json(), "train_windows": len(train_ds),
-                                          "train_pool_windows": len(pool), "val_windows": len(val_ds)}, device)
-    return _finish(out, cfg, history, data, {"split": split.to_json(), "train_windows": len(train_ds),
-                                             "train_pool_windows": len(pool), "val_windows": len(val_ds)},
-                   device)
+        _finish(out, cfg, history, data, sizes, device)
+    return _finish(out, cfg, history, data, sizes, device)
 
 
 # ---------------------------------------------------------------------------------------------- CLM

@@ -1,0 +1,91 @@
+"""Recording from a live system over real Zenoh sessions on loopback, and the command line."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from protocol import keys
+from protocol.images import encode_jpeg
+from protocol.messages import RobotState, SimCameraFrame, TactileFrame
+from protocol.transport import MessagePublisher
+from tests.waiting import wait_until
+from workstation.cli import main
+from workstation.data.episode import read_episode
+from workstation.data.recorder import LiveRecorder
+
+
+def _publish(session: zenoh.Session, stop: threading.Event, sent: list[bytes]) -> None:
+    img = encode_jpeg(np.full((48, 64, 3), 40, np.uint8))
+    with MessagePublisher(session, keys.finger_frame("finger0")) as fp, \
+            MessagePublisher(session, keys.robot_state("panda0")) as sp, \
+            MessagePublisher(session, keys.sim_camera("finger0")) as cp:
+        seq = 0
+        for i in range(100_000):
+            if stop.wait(0.002):
+                break
+            stamp = 1_000_000_000 + i * 2_000_000
+            st = RobotState(robot_id="panda0", seq=i, stamp_wall_ns=stamp, stamp_mono_ns=stamp,
+                            position_m=(0.0, i * 1e-4, 0.3), orientation_xyzw=(0.0, 0.0, 0.0, 1.0),
+                            euler_zyx_rad=(0.0, 0.0, 0.0), linear_velocity_m_s=(0.0, 0.05, 0.0),
+                            angular_velocity_rad_s=(0.0, 0.0, 0.0), push_id=0, push_phase="idle",
+                            push_t_s=0.0, push=None, yaw_rate_rad_s=0.0)
+            sp.put(st)
+            if i % 8 == 0:
+                seq += 2 if i % 64 == 0 and i else 1  # a gap now and then: a dropped frame
+                f = TactileFrame(finger_id="finger0", seq=seq, capture_mono_ns=stamp, capture_wall_ns=stamp,
+                                 publish_wall_ns=stamp, encoding="jpeg", width=64, height=48, data=img)
+                raw = f.encode()
+                sent.append(raw)
+                fp.put_raw(raw)
+                cp.put(SimCameraFrame(finger_id="finger0", seq=seq, sim_time_ns=stamp, stamp_wall_ns=stamp,
+                                      encoding="jpeg", width=64, height=48, data=img, in_contact=True,
+                                      contact_s=0.4, normal_force_n=0.1, contact_lost=False, push_id=0))
+
+
+def test_live_recording_keeps_every_message_as_received(session_pair: tuple[zenoh.Session, zenoh.Session],
+                                                        tmp_path: Path) -> None:
+    pub, sub = session_pair
+    rec = LiveRecorder(sub, "finger0", "panda0")
+    stop, sent = threading.Event(), []
+    t = threading.Thread(target=_publish, args=(pub, stop, sent), daemon=True)
+    t.start()
+    try:
+        wait_until(lambda: rec.counters.last_seq is not None, timeout_s=10, what="frames arriving")
+        meta = rec.record_episode(tmp_path / "ep-00000", {"kind": "free", "seed": 3}, None, 0.6,
+                                  threading.Event())
+    finally:
+        stop.set()
+        t.join(timeout=10)
+        rec.close()
+    ep = read_episode(tmp_path / "ep-00000")
+    assert meta["status"] == "complete" and ep.complete
+    assert len(ep.frames) > 5 and len(ep.state) > 5 * 8 // 2 and len(ep.truth) > 0
+    assert {r["msg"] for r in ep.frames} <= set(sent)  # the very bytes that crossed the wire
+    assert ep.meta["drops"] >= 1  # seq gaps counted
+    assert ep.meta["finger_to_robot_clock_ns"] == 0  # sim truth present: same clock
+    assert ep.truth[0]["contact_s"] == pytest.approx(0.4)
+
+
+def test_record_command_line_errors_are_clear(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["record", "--backend", "sim", "--episodes", "0", "--out", str(tmp_path)]) == 2
+    assert "--episodes" in capsys.readouterr().err
+    assert main(["record", "--backend", "sim", "--calibration", "--locations", "40", "--out",
+                 str(tmp_path)]) == 2
+    assert "do not fit" in capsys.readouterr().err
+
+
+def test_sim_calibration_set(tmp_path: Path) -> None:
+    assert main(["record", "--backend", "sim", "--calibration", "--locations", "3", "--depths", "2",
+                 "--out", str(tmp_path / "cal"), "--no-progress"]) == 0
+    from workstation.data.dataset import FrameCache
+
+    fc = FrameCache.build(tmp_path / "cal")
+    s = fc.s_true[np.isfinite(fc.s_true)]
+    # 3 locations 5 mm apart round the middle of the 60 mm finger: 25, 30, 35 mm.
+    np.testing.assert_allclose(sorted(set(np.round(s, 6))), [25 / 60, 30 / 60, 35 / 60], atol=1e-6)
+    assert all(not np.isfinite(fc.s_true[e.reference]) for e in fc.episodes)
