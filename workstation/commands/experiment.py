@@ -89,9 +89,9 @@ def add_parser(sub: Any) -> None:
 
 def main(args: argparse.Namespace) -> int:
     from protocol.settings import load_section
-    from workstation.experiment.gains import control_configs
     from workstation.experiment.config import ExperimentConfig, with_bench_latency
     from workstation.experiment.experiment import FULL, QUICK, RerunTrials, run_trials
+    from workstation.experiment.gains import control_configs
     from workstation.experiment.plots import write_plots
     from workstation.experiment.results import experiment_json, plan_trials, timings_json, write_json
     from workstation.experiment.runner import load_models
