@@ -141,6 +141,18 @@ def _load_state(path: Path, model: nn.Module, opt: torch.optim.Optimizer) -> tup
                                         best_epoch=int(h["best_epoch"]), wall_s=float(h["wall_s"]))
 
 
+def _optimizer_and_resume(model: nn.Module, lr: float, state_path: Path,
+                          resume: bool) -> tuple[torch.optim.Optimizer, int, History]:
+    """Adam over ``model``; with ``resume``, model, moments and history from ``state_path``."""
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    if resume and state_path.exists():
+        start_epoch, history = _load_state(state_path, model, opt)
+        log.info("resumed from %s after epoch %d (best val %.5f)", state_path, start_epoch,
+                 history.best_val)
+        return opt, start_epoch, history
+    return opt, 0, History()
+
+
 def plot_loss_curve(path: Path, history: History, title: str) -> None:
     import matplotlib
 
@@ -309,13 +321,8 @@ def _train_tfm(fc: FrameCache, data: Path, out: Path, cfg: TrainConfig, device: 
     if cfg.identity_skip_init:
         init_skip_identity(model)
     model = model.to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    history = History()
-    start_epoch = 0
     state_path = out / "tfm.train_state.pt"
-    if resume and state_path.exists():
-        start_epoch, history = _load_state(state_path, model, opt)
-        log.info("resumed from %s after epoch %d (best val %.5f)", state_path, start_epoch, history.best_val)
+    opt, start_epoch, history = _optimizer_and_resume(model, cfg.lr, state_path, resume)
 
     current = {"epoch": start_epoch}
 
@@ -415,12 +422,8 @@ def _train_clm(fc: FrameCache, data: Path, out: Path, cfg: TrainConfig, device: 
     val_ds = torch.utils.data.TensorDataset(x[val_idx], y[val_idx])
     ccfg = CLMConfig.from_dict(model_config) if model_config else CLMConfig()
     model = CLM(ccfg).to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    history = History()
-    start_epoch = 0
     state_path = out / "clm.train_state.pt"
-    if resume and state_path.exists():
-        start_epoch, history = _load_state(state_path, model, opt)
+    opt, start_epoch, history = _optimizer_and_resume(model, cfg.lr, state_path, resume)
 
     def step(batch: Any) -> Tensor:
         diff, target = batch[0].to(device), batch[1].to(device)
