@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -100,6 +101,22 @@ def _moving_blob_clip(n: int, size: int, shift: int) -> torch.Tensor:
     return torch.stack(frames)
 
 
+def _fit(model: torch.nn.Module, loss_fn: Callable[[], torch.Tensor], lr: float,
+         max_steps: int) -> list[float]:
+    """Adam on ``loss_fn`` until the loss falls 20x or ``max_steps``; the loss of every step."""
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    losses: list[float] = []
+    for _ in range(max_steps):
+        opt.zero_grad()
+        loss = loss_fn()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+        if losses[-1] < losses[0] / 20:
+            break
+    return losses
+
+
 def test_tfm_overfits_a_handful_of_frames() -> None:
     torch.manual_seed(0)
     tfm = TFM(TINY)
@@ -108,16 +125,8 @@ def test_tfm_overfits_a_handful_of_frames() -> None:
     poses = torch.linspace(-1, 1, window)[None, :, None].expand(2, window, 6).clone()
     poses[1] *= 0.5
     target = clips[:, TINY.context:]
-    opt = torch.optim.Adam(tfm.parameters(), lr=3e-3)
-    losses = []
-    for _ in range(300):
-        opt.zero_grad()
-        loss = torch.nn.functional.mse_loss(tfm(clips, poses, teacher_forcing=True), target)
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
-        if losses[-1] < losses[0] / 20:
-            break
+    losses = _fit(tfm, lambda: torch.nn.functional.mse_loss(tfm(clips, poses, teacher_forcing=True),
+                                                            target), lr=3e-3, max_steps=300)
     assert losses[-1] < losses[0] / 10, (losses[0], losses[-1])
 
 
@@ -128,16 +137,8 @@ def test_clm_overfits_locations() -> None:
     clip = _moving_blob_clip(6, 16, 2)
     diff = clip - clip[:1] * 0
     s_true = torch.linspace(0.1, 0.9, 6)
-    opt = torch.optim.Adam(clm.parameters(), lr=1e-2)
-    losses = []
-    for _ in range(400):
-        opt.zero_grad()
-        loss = torch.nn.functional.mse_loss(clm(diff), s_true)
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
-        if losses[-1] < losses[0] / 20:
-            break
+    losses = _fit(clm, lambda: torch.nn.functional.mse_loss(clm(diff), s_true), lr=1e-2,
+                  max_steps=400)
     assert losses[-1] < losses[0] / 10, (losses[0], losses[-1])
 
 
