@@ -178,25 +178,31 @@ def decode_payload(data: bytes, expect: type[M] | None) -> Any:
 class Subscription:
     """A decoded subscriber; close it (or use ``with``) before the session closes."""
 
-    def __init__(self, session: zenoh.Session, key: str, on_message: Callable[[Any], None],
-                 expect: type[Message] | None = None) -> None:
+    def __init__(self, session: zenoh.Session, key: str, on_message: Callable[..., None],
+                 expect: type[Message] | None = None, with_payload: bool = False) -> None:
+        """``with_payload``: call ``on_message(msg, raw_bytes)`` (a recorder keeps the bytes)."""
         self.key = key
         self.stats = ChannelStats()
         self._on_message = on_message
         self._expect = expect
+        self._with_payload = with_payload
         self._log = _RateLimitedLog()
         self._sub = session.declare_subscriber(key, self._handle)
 
     def _handle(self, sample: zenoh.Sample) -> None:
+        raw = _payload(sample.payload)
         try:
-            msg = decode_payload(_payload(sample.payload), self._expect)
+            msg = decode_payload(raw, self._expect)
         except DecodeError as exc:
             self.stats.count("bad", str(exc))
             self._log.warning("bad message on %s: %s", sample.key_expr, exc)
             return
         self.stats.count("received")
         try:
-            self._on_message(msg)
+            if self._with_payload:
+                self._on_message(msg, raw)
+            else:
+                self._on_message(msg)
         except Exception as exc:  # a failing handler must not kill the subscriber
             self.stats.count("callback_errors", repr(exc))
             self._log.warning("handler for %s failed: %r", self.key, exc)

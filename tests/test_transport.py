@@ -188,3 +188,18 @@ def test_session_config_has_scouting_off_and_loopback_listen() -> None:
     text = str(conf.get_json("scouting/multicast/enabled"))
     assert text == "false"
     assert "127.0.0.1" in str(conf.get_json("listen/endpoints"))
+
+
+def test_subscription_can_hand_over_the_payload_as_received(
+        session_pair: tuple[zenoh.Session, zenoh.Session]) -> None:
+    a, b = session_pair
+    got: list[tuple[protocol.LedCommand, bytes]] = []
+    with transport.Subscription(b, KEY, lambda m, raw: got.append((m, raw)),
+                                expect=protocol.LedCommand, with_payload=True) as sub:
+        _wait_matched(a, KEY)
+        sent = protocol.LedCommand("finger0", 7, 7, True).encode()
+        with transport.MessagePublisher(a, KEY, control=True) as pub:
+            pub.put_raw(b"\xc1")
+            pub.put_raw(sent)
+            wait_until(lambda: bool(got), 5.0, "the good message")
+    assert got == [(protocol.decode(sent), sent)] and sub.stats.bad == 1

@@ -20,10 +20,10 @@ from typing import Any
 
 import zenoh
 
-from protocol import ClockProbe, ClockReply, ControlTelemetry, DecodeError, FingerStatus, decode, keys
+from protocol import ClockProbe, ClockReply, ControlTelemetry, FingerStatus, keys
 from protocol.clock import ClockSample, OffsetEstimator, wall_ns
 from protocol.messages import PushReply, PushRequest, PushSpec, RobotState, SimCameraFrame, TactileFrame
-from protocol.transport import query
+from protocol.transport import Subscription, query
 from workstation.data.episode import EpisodeWriter
 
 log = logging.getLogger(__name__)
@@ -54,7 +54,6 @@ class LiveCounters:
     states: int = 0
     truth: int = 0
     drops: int = 0  # gaps in the finger's frame seq
-    bad: int = 0  # payloads that did not decode
     last_seq: int | None = None
     controller: str = ""  # from ControlTelemetry, if a controller is running
     push_done: set[int] = field(default_factory=set)
@@ -71,36 +70,26 @@ class LiveRecorder:
         self.counters = LiveCounters()
         self._writer: EpisodeWriter | None = None
         self._subs = [
-            session.declare_subscriber(keys.finger_frame(finger_id), self._on_frame),
-            session.declare_subscriber(keys.robot_state(robot_id), self._on_state),
-            session.declare_subscriber(keys.sim_camera(finger_id), self._on_truth),
-            session.declare_subscriber(keys.ctrl_telemetry(finger_id), self._on_telemetry),
+            Subscription(session, keys.finger_frame(finger_id), self._on_frame, TactileFrame,
+                         with_payload=True),
+            Subscription(session, keys.robot_state(robot_id), self._on_state, RobotState,
+                         with_payload=True),
+            Subscription(session, keys.sim_camera(finger_id), self._on_truth, SimCameraFrame),
+            Subscription(session, keys.ctrl_telemetry(finger_id), self._on_telemetry,
+                         ControlTelemetry),
         ]
+
+    @property
+    def bad_messages(self) -> int:
+        """Payloads that did not decode, or had the wrong type, on any recorded key."""
+        return sum(s.stats.bad for s in self._subs)
 
     def close(self) -> None:
         for s in self._subs:
-            s.undeclare()
+            s.close()
         self._subs = []
 
-    def _decode(self, sample: zenoh.Sample, cls: type) -> tuple[bytes, Any] | None:
-        raw = bytes(sample.payload.to_bytes())
-        try:
-            msg = decode(raw)
-        except DecodeError:
-            with self.counters.lock:
-                self.counters.bad += 1
-            return None
-        if not isinstance(msg, cls):
-            with self.counters.lock:
-                self.counters.bad += 1
-            return None
-        return raw, msg
-
-    def _on_frame(self, sample: zenoh.Sample) -> None:
-        got = self._decode(sample, TactileFrame)
-        if got is None:
-            return
-        raw, msg = got
+    def _on_frame(self, msg: TactileFrame, raw: bytes) -> None:
         now = wall_ns()
         with self.counters.lock:
             c = self.counters
@@ -111,11 +100,7 @@ class LiveRecorder:
                 self._writer.frame(raw, now)
                 c.frames += 1
 
-    def _on_state(self, sample: zenoh.Sample) -> None:
-        got = self._decode(sample, RobotState)
-        if got is None:
-            return
-        raw, msg = got
+    def _on_state(self, msg: RobotState, raw: bytes) -> None:
         now = wall_ns()
         with self.counters.lock:
             if msg.push_phase == "done":
@@ -124,19 +109,14 @@ class LiveRecorder:
                 self._writer.state(raw, now)
                 self.counters.states += 1
 
-    def _on_truth(self, sample: zenoh.Sample) -> None:
-        got = self._decode(sample, SimCameraFrame)
-        if got is None:
-            return
+    def _on_truth(self, msg: SimCameraFrame) -> None:
         with self.counters.lock:
             if self._writer is not None:
-                self._writer.truth(truth_fields(got[1]))
+                self._writer.truth(truth_fields(msg))
                 self.counters.truth += 1
 
-    def _on_telemetry(self, sample: zenoh.Sample) -> None:
-        got = self._decode(sample, ControlTelemetry)
-        if got is not None:
-            self.counters.controller = got[1].controller
+    def _on_telemetry(self, msg: ControlTelemetry) -> None:
+        self.counters.controller = msg.controller
 
     # ------------------------------------------------------------------------------------------
 
@@ -215,7 +195,8 @@ class LiveRecorder:
         finally:
             with c.lock:
                 self._writer = None
-            summary: dict[str, Any] = {"push_id": push_id, "drops": c.drops, "bad_messages": c.bad,
+            summary: dict[str, Any] = {"push_id": push_id, "drops": c.drops,
+                                       "bad_messages": self.bad_messages,
                                        "controller": meta.get("controller") or c.controller or "none"}
             # In sim the finger stamps frames with the bridge's sim clock: no offset to apply.
             if c.truth > 0:
