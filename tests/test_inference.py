@@ -21,9 +21,10 @@ from workstation.inference import (
     export_onnx,
     make_predictor,
 )
-from workstation.models.clm import CLMConfig
-from workstation.models.folder import ModelBundle, random_bundle
-from workstation.models.tfm import TFMConfig
+from workstation.models.clm import CLM, CLMConfig
+from workstation.models.folder import ModelBundle, bundle_from_modules, random_bundle
+from workstation.models.scaling import PoseScaler
+from workstation.models.tfm import TFM, TFMConfig
 
 torch.set_num_threads(1)
 
@@ -181,3 +182,28 @@ def test_carry_state_option(small: ModelBundle, cache_dir: Path) -> None:
     assert np.abs(jumped.pred - eager.step(frames[5:8], poses[5:12], reference).pred).max() <= 1e-3
     with pytest.raises(InferenceError, match="carry_state"):
         make_predictor(small, "eager", carry_state=True)
+
+
+@pytest.mark.parametrize("output", ["residual", "warp"])
+def test_exported_output_options_match_eager(cache_dir: Path, output: str) -> None:
+    """The residual and warp output stages (models/tfm.py) export and match the reference."""
+    cfg = TFMConfig(context=3, horizon=4, image_size=32, enc_channels=(16, 32), dec_channels=16,
+                    output=output)
+    torch.manual_seed(2)
+    tfm = TFM(cfg)
+    with torch.no_grad():  # leave the "copy last" start: some change and some warp to compute
+        torch.nn.init.normal_(tfm.skip.weight, std=0.02)
+        if output == "warp":
+            torch.nn.init.normal_(tfm.warp.weight, std=0.05)
+    bundle = bundle_from_modules(tfm, CLM(CLMConfig(image_size=32)), PoseScaler((-1.0,) * 6, (1.0,) * 6))
+    frames, poses, reference = _small_inputs()
+    eager = EagerPredictor(bundle, threads=1)
+    for backend in ("onnxruntime", "openvino"):
+        fast = ExportedPredictor(bundle, backend, precision="f32", threads=1, cache_dir=cache_dir)
+        for i in range(2):
+            want, got = eager.step(frames[i:i + 3], poses[i:i + 7], reference), fast.step(
+                frames[i:i + 3], poses[i:i + 7], reference)
+            assert np.abs(got.pred - want.pred).max() <= 1e-4, backend
+            assert np.abs(got.s_pred - want.s_pred).max() <= 1e-4, backend
+            last = np.repeat(frames[i + 2][None], 4, axis=0)
+            assert np.abs(want.pred - last).max() > 1e-3  # the output stage did something

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
@@ -78,3 +79,40 @@ def test_bad_config_is_refused() -> None:
         TrainConfig(model="tfm", lr=-1.0)
     with pytest.raises(ValueError, match="model"):
         TrainConfig(model="gan")
+    with pytest.raises(ValueError, match="output"):
+        TrainConfig(model="tfm", output="sigmoid")
+
+
+@pytest.mark.parametrize("output", ["residual", "warp"])
+def test_init_from_a_thesis_model_into_a_change_output(data: Path, tmp_path: Path, output: str) -> None:
+    """Fine-tuning: every weight but the output conv carries over; the residual model starts as
+    copy-last; the run records where it started; a mismatched folder is refused."""
+    src = tmp_path / "thesis"
+    base: dict[str, Any] = dict(model="tfm", batch_size=2, stride=6, val_fraction=0.25, progress=False)
+    train(data, src, TrainConfig(epochs=1, lr=1e-3, **base), model_config=SMALL_TFM)
+    thesis, _ = load_tfm(src)
+    out = tmp_path / "residual"
+    rec = train(data, out, TrainConfig(epochs=1, lr=1e-9, output=output, init_from=str(src),
+                                       **base), model_config=SMALL_TFM)
+    assert rec["init_from"]["folder"] == str(src) and len(rec["init_from"]["digest"]) == 64
+    tuned, _ = load_tfm(out)
+    assert tuned.config.output == output and thesis.config.output == "thesis"
+    tuned_state = tuned.state_dict()
+    assert all(k.startswith("warp.") for k in set(tuned_state) - set(thesis.state_dict()))
+    for name, a in thesis.state_dict().items():
+        b = tuned_state[name]
+        if name.startswith("skip."):
+            assert float(b.abs().max()) < 1e-6, name  # zero change, up to the 1e-9 learning rate
+            continue
+        assert torch.allclose(a, b, atol=1e-3), name  # fp16 storage of (nearly) the same weights
+    frames = torch.rand(1, tuned.config.window, 3, 64, 64)
+    with torch.no_grad():
+        pred = tuned(frames, torch.zeros(1, tuned.config.window, 6))
+    last = frames[:, tuned.config.context - 1:tuned.config.context]
+    assert torch.allclose(pred, last.expand_as(pred), atol=1e-4)
+    with pytest.raises(ValueError, match="does not match"):
+        other = TrainConfig(epochs=1, output="residual", init_from=str(src), **base)
+        train(data, tmp_path / "other", other, model_config={"dec_channels": 4, "enc_channels": [8, 16]})
+    with pytest.raises(ValueError, match="init-from"):
+        train(data, tmp_path / "none", TrainConfig(epochs=1, init_from=str(tmp_path / "missing"), **base),
+              model_config=SMALL_TFM)

@@ -42,6 +42,13 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--max-val-windows", type=int, default=0, help="TFM: validation subset (0: all)")
     p.add_argument("--no-identity-init", action="store_true",
                    help="TFM: plain random init of the skip conv (default: pass-through of the frame)")
+    p.add_argument("--output", choices=("thesis", "residual", "warp"), default="thesis",
+                   help="TFM output stage: the thesis's tanh skip (default), residual (the change to "
+                        "the current frame) or warp (residual + a local warp; see docs/models.md)")
+    p.add_argument("--output-levels", type=int, default=0, metavar="L",
+                   help="TFM: round predictions to an L-level grid (255: the camera's 8 bits; 0: off)")
+    p.add_argument("--init-from", type=Path, metavar="DIR",
+                   help="TFM: start from the weights of this model folder (fine-tuning)")
     p.add_argument("--warmup-epochs", type=int, default=0,
                    help="TFM: first epochs roll out only --warmup-horizon frames (cheap steps)")
     p.add_argument("--warmup-horizon", type=int, default=1, help="TFM: warm-up rollout length (default 1)")
@@ -66,7 +73,9 @@ def run(args: argparse.Namespace) -> int:
                           clip_norm=args.clip_norm, seed=args.seed, val_fraction=args.val_fraction,
                           stride=args.stride, contact_only=args.contact_only,
                           max_train_windows=args.max_train_windows, max_val_windows=args.max_val_windows,
-                          identity_skip_init=not args.no_identity_init, warmup_epochs=args.warmup_epochs,
+                          identity_skip_init=not args.no_identity_init, output=args.output,
+                          output_levels=args.output_levels, init_from=str(args.init_from or ""),
+                          warmup_epochs=args.warmup_epochs,
                           warmup_horizon=args.warmup_horizon, bf16=args.bf16, device=args.device,
                           threads=args.threads, teacher_forcing=args.teacher_forcing,
                           fp16_weights=not args.fp32_weights, progress=not args.no_progress)

@@ -32,6 +32,7 @@ from torch import Tensor, nn
 
 from workstation.data.dataset import FrameCache, WindowDataset, fit_scaler, split_episodes, windows_loader
 from workstation.models.folder import save_model_folder
+from workstation.models.tfm import TFM, zero_conv
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +53,9 @@ class TrainConfig:
     max_train_windows: int = 0  # TFM: windows per epoch, drawn afresh each epoch from the pool (0: all)
     max_val_windows: int = 0  # TFM: evenly spaced subset of the validation windows (0: all)
     identity_skip_init: bool = True  # TFM: start the skip conv as a pass-through of the current frame
+    output: str = "thesis"  # TFM output stage: "thesis" (tanh skip) or "residual" (see models/tfm.py)
+    output_levels: int = 0  # TFM: 0 continuous, 255 rounded to the camera's 8-bit grid (models/tfm.py)
+    init_from: str = ""  # TFM: model folder whose weights start this run (fine-tuning); "" = fresh init
     warmup_epochs: int = 0  # TFM: first epochs train a short rollout (cheaper steps: reconstruction first)
     warmup_horizon: int = 1  # TFM: predicted frames per window during the warm-up epochs
     bf16: bool = False  # bf16 autocast (CPU with AMX or GPU): ~3x faster here
@@ -76,6 +80,10 @@ class TrainConfig:
             raise ValueError("warmup_epochs must be >= 0 and warmup_horizon >= 1")
         if self.max_train_windows < 0 or self.max_val_windows < 0 or self.threads < 0:
             raise ValueError("max_train_windows, max_val_windows and threads must be >= 0")
+        from workstation.models.tfm import OUTPUTS
+
+        if self.output not in OUTPUTS:
+            raise ValueError(f"output must be one of {OUTPUTS}, got {self.output!r}")
 
 
 @dataclass
@@ -223,6 +231,38 @@ def init_skip_identity(tfm: nn.Module) -> None:
             conv.bias.zero_()
 
 
+def init_from_folder(tfm: TFM, folder: Path) -> str:
+    """Start ``tfm`` from the TFM weights of the model folder ``folder``; returns its digest.
+
+    The architectures must match except for the output stage. Going from the thesis's
+    output to the residual one keeps every weight but the skip conv's, which starts at
+    zero (the residual model's "copy the last frame"), so a trained thesis model's
+    encoder, ConvLSTMs and decoder carry over.
+    """
+    import hashlib
+    from dataclasses import replace as dc_replace
+
+    from workstation.models.folder import TFM_FILE, ModelFolderError, load_tfm
+
+    try:
+        src, _ = load_tfm(folder)
+        digest = hashlib.sha256((folder / TFM_FILE).read_bytes()).hexdigest()
+    except (ModelFolderError, OSError) as exc:
+        raise ValueError(f"--init-from {folder}: {exc}") from None
+    mine = tfm.config
+    if dc_replace(src.config, output=mine.output, output_levels=mine.output_levels) != mine:
+        raise ValueError(f"--init-from {folder}: its TFM config {src.config.to_dict()} does not match "
+                         f"this run's {mine.to_dict()}")
+    missing, unexpected = tfm.load_state_dict({k: v.float() for k, v in src.state_dict().items()},
+                                              strict=False)
+    if unexpected or any(not k.startswith("warp.") for k in missing):
+        raise ValueError(f"--init-from {folder}: weights do not fit (missing {missing}, unexpected "
+                         f"{unexpected})")
+    if src.config.output == "thesis" and mine.output != "thesis":
+        zero_conv(tfm.skip)  # a change of zero: the new output stage starts as "copy last"
+    return digest
+
+
 def tfm_step_loss(tfm: nn.Module, frames: Tensor, poses: Tensor, context: int,
                   teacher_forcing: bool) -> Tensor:
     """L1 between the predictions of frames c.. and those frames; frames (B, c+h, 3, H, W)."""
@@ -301,11 +341,15 @@ def _finish(out: Path, cfg: TrainConfig, history: History, data: Path, extra: di
 
 def _train_tfm(fc: FrameCache, data: Path, out: Path, cfg: TrainConfig, device: torch.device,
                resume: bool, model_config: dict[str, Any]) -> dict[str, Any]:
-    from workstation.models.tfm import TFM, TFMConfig
+    from workstation.models.tfm import TFMConfig
 
     split = split_episodes(fc.episode_names, cfg.seed, cfg.val_fraction)
     scaler = fit_scaler(fc, split.train)
     tcfg = TFMConfig.from_dict(model_config) if model_config else TFMConfig()
+    if "output" not in model_config:
+        tcfg = replace(tcfg, output=cfg.output)
+    if "output_levels" not in model_config:
+        tcfg = replace(tcfg, output_levels=cfg.output_levels)
     train_ds = WindowDataset(fc, split.train, scaler, tcfg.window, cfg.stride, cfg.contact_only)
     val_ds = WindowDataset(fc, split.val, scaler, tcfg.window, cfg.stride, cfg.contact_only)
     pool = list(train_ds.starts)
@@ -318,7 +362,10 @@ def _train_tfm(fc: FrameCache, data: Path, out: Path, cfg: TrainConfig, device: 
     log.info("TFM: %d train windows (%d episodes), %d val windows (%d episodes), device %s, bf16 %s",
              len(train_ds), len(split.train), len(val_ds), len(split.val), device, cfg.bf16)
     model = TFM(tcfg)
-    if cfg.identity_skip_init:
+    init_digest = None
+    if cfg.init_from:
+        init_digest = init_from_folder(model, Path(cfg.init_from))
+    elif cfg.identity_skip_init and tcfg.output == "thesis":
         init_skip_identity(model)
     model = model.to(device)
     state_path = out / "tfm.train_state.pt"
@@ -347,8 +394,18 @@ def _train_tfm(fc: FrameCache, data: Path, out: Path, cfg: TrainConfig, device: 
         with _autocast(device, cfg.bf16):
             return tfm_step_loss(model, frames, poses, tcfg.context, False)
 
-    sizes = {"split": split.to_json(), "train_windows": min(len(pool), cfg.max_train_windows or len(pool)),
-             "train_pool_windows": len(pool), "val_windows": len(val_ds)}
+    # The bar to clear: the last context frame repeated, on the same validation windows.
+    with torch.no_grad():
+        base = [(float(torch.nn.functional.l1_loss(
+                    fr[:, tcfg.context - 1:tcfg.context].expand_as(fr[:, tcfg.context:]),
+                    fr[:, tcfg.context:])), int(fr.shape[0]))
+                 for fr, _, _ in windows_loader(val_ds, cfg.batch_size, False, 0)]
+    val_copy_last = sum(v * n for v, n in base) / max(1, sum(n for _, n in base))
+    log.info("copy-last baseline on the validation windows: L1 %.5f", val_copy_last)
+    sizes = {"split": split.to_json(), "val_copy_last_l1": val_copy_last,
+             "train_windows": min(len(pool), cfg.max_train_windows or len(pool)),
+             "train_pool_windows": len(pool), "val_windows": len(val_ds),
+             "init_from": {"folder": cfg.init_from, "digest": init_digest} if cfg.init_from else None}
     for epoch in _bar(range(start_epoch + 1, cfg.epochs + 1), cfg.progress, desc="TFM epochs",
                       unit="epoch", initial=start_epoch, total=cfg.epochs):
         t0 = time.monotonic()
@@ -370,8 +427,8 @@ def _train_tfm(fc: FrameCache, data: Path, out: Path, cfg: TrainConfig, device: 
             history.best_val, history.best_epoch = val_loss, epoch
             save_model_folder(out, tfm=_cpu_copy(model), scaler=scaler, half=cfg.fp16_weights)
         _save_state(state_path, model, opt, epoch, history)
-        log.info("epoch %d: train L1 %.5f, val L1 %.5f, %.0f s train + %.0f s val", epoch, train_loss,
-                 val_loss, t1 - t0, t2 - t1)
+        log.info("epoch %d: train L1 %.5f, val L1 %.5f (copy-last %.5f), %.0f s train + %.0f s val", epoch,
+                 train_loss, val_loss, val_copy_last, t1 - t0, t2 - t1)
         _finish(out, cfg, history, data, sizes, device)
     return _finish(out, cfg, history, data, sizes, device)
 
