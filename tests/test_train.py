@@ -37,7 +37,8 @@ def test_a_few_steps_reduce_the_loss_and_write_the_folder(data: Path, tmp_path: 
     tfm, scaler = load_tfm(out)  # loads on its own, fp16 weights back as fp32
     assert tfm.config.enc_channels == (8, 16) and scaler.dim == 6
     doc = json.loads((out / "training.json").read_text())["tfm"]
-    for key in ("data_seed", "code_commit", "epochs", "wall_s", "seconds_per_epoch", "final", "split"):
+    for key in ("data_seed", "code_commit", "epochs", "wall_s", "seconds_per_epoch", "final", "split",
+                "val_copy_last_l1"):
         assert key in doc
     assert doc["epochs"] == 3 and set(doc["split"]["train"]).isdisjoint(doc["split"]["val"])
     assert (out / "loss_curve_tfm.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -161,7 +161,8 @@ def _optimizer_and_resume(model: nn.Module, lr: float, state_path: Path,
     return opt, 0, History()
 
 
-def plot_loss_curve(path: Path, history: History, title: str) -> None:
+def plot_loss_curve(path: Path, history: History, title: str, baseline: float | None = None) -> None:
+    """Train and validation loss per epoch; ``baseline``: copy-last's validation loss, as a line."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -173,6 +174,8 @@ def plot_loss_curve(path: Path, history: History, title: str) -> None:
     ax.plot(ep, [e["val_loss"] for e in history.epochs], "s-", label="validation")
     if history.best_epoch:
         ax.axvline(history.best_epoch, color="grey", ls=":", label=f"best (epoch {history.best_epoch})")
+    if baseline is not None:
+        ax.axhline(baseline, color="tab:red", ls="--", label="copy-last frame (validation)")
     ax.set_xlabel("epoch")
     ax.set_ylabel("loss")
     ax.set_title(title)
@@ -335,7 +338,8 @@ def _finish(out: Path, cfg: TrainConfig, history: History, data: Path, extra: di
     }
     update_training_json(out, cfg.model, record)
     plot_loss_curve(out / f"loss_curve_{cfg.model}.png", history,
-                    f"{cfg.model.upper()} ({'L1' if cfg.model == 'tfm' else 'MSE'} loss)")
+                    f"{cfg.model.upper()} ({'L1' if cfg.model == 'tfm' else 'MSE'} loss)",
+                    extra.get("val_copy_last_l1"))
     return record
 
 
