@@ -20,6 +20,7 @@ from workstation.inference import (
     InferenceError,
     export_onnx,
     make_predictor,
+    padded_tfm,
 )
 from workstation.models.clm import CLM, CLMConfig
 from workstation.models.folder import ModelBundle, bundle_from_modules, random_bundle
@@ -207,3 +208,26 @@ def test_exported_output_options_match_eager(cache_dir: Path, output: str) -> No
             assert np.abs(got.s_pred - want.s_pred).max() <= 1e-4, backend
             last = np.repeat(frames[i + 2][None], 4, axis=0)
             assert np.abs(want.pred - last).max() > 1e-3  # the output stage did something
+
+
+def test_padded_tfm_computes_the_same_function(bundle: ModelBundle) -> None:
+    """The export-time padding of the second ConvLSTM (140 -> 144 channels) changes nothing."""
+    padded = padded_tfm(bundle.tfm)
+    assert padded.lstm2.hidden_dim == 144 and bundle.tfm.lstm2.hidden_dim == 140
+    assert padded_tfm(padded) is padded  # already a multiple of 16
+    torch.manual_seed(3)
+    frames, poses = torch.rand(2, 5, 3, 64, 64), torch.rand(2, 15, 6) * 2 - 1
+    with torch.no_grad():
+        assert torch.allclose(padded(frames, poses), bundle.tfm(frames, poses), atol=1e-6)
+
+
+def test_sibling_shares_compiled_graphs_not_the_context_cache(small: ModelBundle, cache_dir: Path) -> None:
+    frames, poses, reference = _small_inputs()
+    first = ExportedPredictor(small, "onnxruntime", threads=1, cache_dir=cache_dir)
+    first.step(frames[0:3], poses[0:7], reference)
+    twin = first.sibling()
+    assert twin._engines is first._engines and twin.cache is not first.cache
+    got = twin.step(frames[4:7], poses[4:11], reference)
+    want = EagerPredictor(small, threads=1).step(frames[4:7], poses[4:11], reference)
+    assert np.abs(got.pred - want.pred).max() <= 1e-4
+    assert (twin.cache.hits, twin.cache.misses) == (0, 2) and first.cache.misses == 2

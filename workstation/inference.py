@@ -37,6 +37,7 @@ digest and this module's export format, never in the repository.
 from __future__ import annotations
 
 import contextlib
+import copy
 import io
 import logging
 import os
@@ -60,7 +61,7 @@ log = logging.getLogger(__name__)
 
 BACKENDS = ("auto", "eager", "openvino", "onnxruntime")
 PRECISIONS = ("default", "f32", "bf16")
-EXPORT_FORMAT = 2  # bump when the exported graphs change, so stale caches are not reused
+EXPORT_FORMAT = 3  # bump when the exported graphs change, so stale caches are not reused
 
 F32 = npt.NDArray[np.float32]
 
@@ -287,6 +288,41 @@ def _export(module: nn.Module, args: tuple[Tensor, ...], names: Sequence[str], o
     os.replace(tmp, path)
 
 
+def padded_tfm(tfm: TFM, multiple: int = 16) -> TFM:
+    """A copy of ``tfm`` computing the same function with the second ConvLSTM's state padded to
+    a multiple of ``multiple`` channels (140 -> 144), for export.
+
+    OpenVINO's CPU kernels work on blocks of 16 channels; at 140 the four gates of the 560-channel
+    convolution split off mid-block. The extra channels have zero weights and bias in every gate,
+    so their state stays exactly zero (c = sigmoid(0) * 0 + sigmoid(0) * tanh(0) = 0, h = 0) and the
+    decoder gives them zero weights: the outputs are the same (measured about 4 % faster).
+    """
+    hidden = tfm.lstm2.hidden_dim
+    padded = -(-hidden // multiple) * multiple
+    if padded == hidden:
+        return tfm
+    out = copy.deepcopy(tfm)
+    old = tfm.lstm2.conv
+    n_in = old.in_channels - hidden  # the cell's input channels (h1 and the pose tiles)
+    k_lstm, k_dec = tfm.config.lstm_kernel, tfm.config.conv_kernel
+    conv = nn.Conv2d(n_in + padded, 4 * padded, k_lstm, padding=k_lstm // 2, bias=True)
+    dec = nn.Conv2d(padded, tfm.dec1.out_channels, k_dec, padding=k_dec // 2)
+    with torch.no_grad():
+        conv.weight.zero_()
+        assert conv.bias is not None and old.bias is not None
+        assert dec.bias is not None and tfm.dec1.bias is not None
+        conv.bias.zero_()
+        for g in range(4):  # gate g of the original sits at rows g*hidden.., of the copy at g*padded..
+            rows, src = slice(g * padded, g * padded + hidden), slice(g * hidden, (g + 1) * hidden)
+            conv.weight[rows, :n_in + hidden] = old.weight[src]
+            conv.bias[rows] = old.bias[src]
+        dec.weight.zero_()
+        dec.weight[:, :hidden] = tfm.dec1.weight
+        dec.bias.copy_(tfm.dec1.bias)
+    out.lstm2.conv, out.lstm2.hidden_dim, out.dec1 = conv, padded, dec
+    return out.eval()
+
+
 GRAPHS = ("encoder", "rollout", "step", "clm", "stream")
 # What each graph takes and gives (the ONNX input and output names, in order):
 #   encoder: frame (1, 3, H, W)                               -> enc (1, 128, S, S)
@@ -320,16 +356,17 @@ def export_graph(bundle: ModelBundle, name: str, cache_dir: Path | None = None) 
     enc_old = torch.zeros(c - 1, e2, lat, lat)
     x_last, ref = torch.rand(1, *img), torch.rand(*img)
     poses = torch.zeros(c + h, cfg.pose_dim)
+    tfm = padded_tfm(bundle.tfm)  # the same function, friendlier to the CPU kernels
     module: nn.Module
     args: tuple[Tensor, ...]
     dynamic: dict[str, Any] | None = None
     if name == "encoder":
-        module, args, ins, outs = _EncoderGraph(bundle.tfm), (x_last,), ["frame"], ["enc"]
+        module, args, ins, outs = _EncoderGraph(tfm), (x_last,), ["frame"], ["enc"]
     elif name == "rollout":
-        module, args = _RolloutGraph(bundle.tfm), (enc_old, x_last, poses)
+        module, args = _RolloutGraph(tfm), (enc_old, x_last, poses)
         ins, outs = ["enc_old", "x_last", "poses"], ["z_last", "pred"]
     elif name == "step":
-        module, args = _StepGraph(bundle.tfm, bundle.clm), (enc_old, x_last, poses, ref)
+        module, args = _StepGraph(tfm, bundle.clm), (enc_old, x_last, poses, ref)
         ins, outs = ["enc_old", "x_last", "poses", "reference"], ["z_last", "pred", "s"]
     elif name == "clm":
         module, args = _CLMGraph(bundle.clm), (torch.rand(h + 1, *img), ref)
@@ -337,8 +374,8 @@ def export_graph(bundle: ModelBundle, name: str, cache_dir: Path | None = None) 
         dynamic = {"frames": {0: torch.export.Dim("n", min=1, max=4096)}, "reference": None}
     else:
         z1 = torch.zeros(1, e2, lat, lat)
-        z2 = torch.zeros(1, e2 + cfg.action_channels, lat, lat)
-        module = _StreamGraph(bundle.tfm, bundle.clm)
+        z2 = torch.zeros(1, tfm.lstm2.hidden_dim, lat, lat)
+        module = _StreamGraph(tfm, bundle.clm)
         args = (x_last, torch.zeros(h + 1, cfg.pose_dim), z1, z1, z2, z2, ref)
         ins = ["x_new", "poses", "h1", "c1", "h2", "c2", "reference"]
         outs = ["h1_out", "c1_out", "h2_out", "c2_out", "pred", "s"]
@@ -463,11 +500,21 @@ class ExportedPredictor:
         cfg = bundle.tfm_config
         self._c, self._h = cfg.context, cfg.horizon
         self.cache = _EncodingCache(size=2 * cfg.context)
+        self._hidden2 = -(-(cfg.enc_channels[1] + cfg.action_channels) // 16) * 16  # see padded_tfm
         # carry_state: see _StreamGraph. Off by default because it changes the method.
         self.carry_state = carry_state
         self._carried: list[F32] | None = None
         self._carried_frame: F32 | None = None
         self.resets = 0  # carry_state: steps that had to start from a zero state (no continuity)
+
+    def sibling(self) -> ExportedPredictor:
+        """Another predictor on the *same* compiled graphs, with its own context cache and carried
+        state: for a second frame stream in one process (``bench``'s frame-to-command path) without
+        a second compiled copy of the weights. Calls must still not overlap."""
+        twin = copy.copy(self)  # shares self._engines: graphs compiled by either serve both
+        twin.cache = _EncodingCache(size=2 * self._c)
+        twin._carried, twin._carried_frame, twin.resets = None, None, 0
+        return twin
 
     def _engine(self, name: str) -> _Engine:
         """The compiled graph ``name``, exported and compiled on first use (seconds, then cached)."""
@@ -533,7 +580,7 @@ class ExportedPredictor:
             cfg = self.bundle.tfm_config
             lat, e2 = cfg.latent_size, cfg.enc_channels[1]
             z1 = np.zeros((1, e2, lat, lat), np.float32)
-            z2 = np.zeros((1, e2 + cfg.action_channels, lat, lat), np.float32)
+            z2 = np.zeros((1, self._hidden2, lat, lat), np.float32)  # padded_tfm's state size
             state = [z1, z1, z2, z2]
             for t in range(c - 1):
                 state = stream.run([f[t:t + 1], p[t:t + h + 1], *state, ref])[:4]

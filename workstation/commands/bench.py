@@ -171,7 +171,7 @@ def run_bench(cfg: BenchConfig) -> dict[str, Any]:
     from protocol import decode_as
     from protocol.images import frame_image
     from protocol.messages import TactileFrame
-    from workstation.inference import EagerPredictor, default_threads, make_predictor
+    from workstation.inference import EagerPredictor, ExportedPredictor, default_threads, make_predictor
     from workstation.models.folder import DEFAULT_MODEL_DIR, MANIFEST, load_model_folder, random_bundle
     from workstation.models.preprocess import to_model_image
 
@@ -208,8 +208,13 @@ def run_bench(cfg: BenchConfig) -> dict[str, Any]:
 
     # The frame-to-command path gets its own predictor: it sees a different frame stream, and
     # sharing one would thrash the context-encoding cache (and break carry_state's continuity).
-    f2c_predictor = make_predictor(bundle, predictor.backend, precision=cfg.precision, threads=threads,
-                                   cache_dir=cfg.cache_dir, carry_state=cfg.carry_state)
+    # It runs on the same compiled graphs (``sibling``): the live controller has one set.
+    f2c_predictor: Any
+    if isinstance(predictor, ExportedPredictor):
+        f2c_predictor = predictor.sibling()
+    else:
+        f2c_predictor = make_predictor(bundle, predictor.backend, precision=cfg.precision, threads=threads,
+                                       cache_dir=cfg.cache_dir, carry_state=cfg.carry_state)
     f2c, f2c_desc, predicted = _frame_to_command(bundle, f2c_predictor)
     free = 8
     for data in stream[:free]:  # no-contact frames: the controller's reference
