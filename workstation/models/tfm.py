@@ -61,7 +61,7 @@ class TFMConfig:
     conv_kernel: int = 5  # encoder / decoder / skip conv kernel (appendix B)
     lstm_kernel: int = 3  # ConvLSTM kernel (appendix B)
     pose_dim: int = 6  # x, y, z, yaw, pitch, roll, min-max scaled
-    output: str = "thesis"  # "thesis": tanh(skip(decoded, x_t)); "residual": clip(x_t + skip(...), -1, 1)
+    output: str = "thesis"  # output stage: "thesis" | "residual" | "warp" (see the module docstring)
     output_levels: int = 0  # 0: continuous output; 255: rounded to the camera's 8-bit grid (see decode)
 
     def __post_init__(self) -> None:
