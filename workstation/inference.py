@@ -288,9 +288,16 @@ def _export(module: nn.Module, args: tuple[Tensor, ...], names: Sequence[str], o
     os.replace(tmp, path)
 
 
-def padded_tfm(tfm: TFM, multiple: int = 16) -> TFM:
+PAD_CHANNELS = 16  # OpenVINO's CPU block size: padded_tfm rounds the second ConvLSTM's state up to it
+
+
+def padded_size(channels: int) -> int:
+    return -(-channels // PAD_CHANNELS) * PAD_CHANNELS
+
+
+def padded_tfm(tfm: TFM) -> TFM:
     """A copy of ``tfm`` computing the same function with the second ConvLSTM's state padded to
-    a multiple of ``multiple`` channels (140 -> 144), for export.
+    a multiple of ``PAD_CHANNELS`` channels (140 -> 144), for export.
 
     OpenVINO's CPU kernels work on blocks of 16 channels; at 140 the four gates of the 560-channel
     convolution split off mid-block. The extra channels have zero weights and bias in every gate,
@@ -298,7 +305,7 @@ def padded_tfm(tfm: TFM, multiple: int = 16) -> TFM:
     decoder gives them zero weights: the outputs are the same (measured about 4 % faster).
     """
     hidden = tfm.lstm2.hidden_dim
-    padded = -(-hidden // multiple) * multiple
+    padded = padded_size(hidden)
     if padded == hidden:
         return tfm
     out = copy.deepcopy(tfm)
@@ -500,7 +507,6 @@ class ExportedPredictor:
         cfg = bundle.tfm_config
         self._c, self._h = cfg.context, cfg.horizon
         self.cache = _EncodingCache(size=2 * cfg.context)
-        self._hidden2 = -(-(cfg.enc_channels[1] + cfg.action_channels) // 16) * 16  # see padded_tfm
         # carry_state: see _StreamGraph. Off by default because it changes the method.
         self.carry_state = carry_state
         self._carried: list[F32] | None = None
@@ -580,7 +586,8 @@ class ExportedPredictor:
             cfg = self.bundle.tfm_config
             lat, e2 = cfg.latent_size, cfg.enc_channels[1]
             z1 = np.zeros((1, e2, lat, lat), np.float32)
-            z2 = np.zeros((1, self._hidden2, lat, lat), np.float32)  # padded_tfm's state size
+            hidden2 = padded_size(self.bundle.tfm.lstm2.hidden_dim)  # the exported graphs' state size
+            z2 = np.zeros((1, hidden2, lat, lat), np.float32)
             state = [z1, z1, z2, z2]
             for t in range(c - 1):
                 state = stream.run([f[t:t + 1], p[t:t + h + 1], *state, ref])[:4]

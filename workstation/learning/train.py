@@ -32,7 +32,7 @@ from torch import Tensor, nn
 
 from workstation.data.dataset import FrameCache, WindowDataset, fit_scaler, split_episodes, windows_loader
 from workstation.models.folder import save_model_folder
-from workstation.models.tfm import TFM, zero_conv
+from workstation.models.tfm import OUTPUTS, TFM, zero_conv
 
 log = logging.getLogger(__name__)
 
@@ -53,7 +53,7 @@ class TrainConfig:
     max_train_windows: int = 0  # TFM: windows per epoch, drawn afresh each epoch from the pool (0: all)
     max_val_windows: int = 0  # TFM: evenly spaced subset of the validation windows (0: all)
     identity_skip_init: bool = True  # TFM: start the skip conv as a pass-through of the current frame
-    output: str = "thesis"  # TFM output stage: "thesis" (tanh skip) or "residual" (see models/tfm.py)
+    output: str = "thesis"  # TFM output stage: "thesis" (tanh skip), "residual" or "warp" (models/tfm.py)
     output_levels: int = 0  # TFM: 0 continuous, 255 rounded to the camera's 8-bit grid (models/tfm.py)
     init_from: str = ""  # TFM: model folder whose weights start this run (fine-tuning); "" = fresh init
     warmup_epochs: int = 0  # TFM: first epochs train a short rollout (cheaper steps: reconstruction first)
@@ -80,8 +80,6 @@ class TrainConfig:
             raise ValueError("warmup_epochs must be >= 0 and warmup_horizon >= 1")
         if self.max_train_windows < 0 or self.max_val_windows < 0 or self.threads < 0:
             raise ValueError("max_train_windows, max_val_windows and threads must be >= 0")
-        from workstation.models.tfm import OUTPUTS
-
         if self.output not in OUTPUTS:
             raise ValueError(f"output must be one of {OUTPUTS}, got {self.output!r}")
 
@@ -238,9 +236,9 @@ def init_from_folder(tfm: TFM, folder: Path) -> str:
     """Start ``tfm`` from the TFM weights of the model folder ``folder``; returns its digest.
 
     The architectures must match except for the output stage. Going from the thesis's
-    output to the residual one keeps every weight but the skip conv's, which starts at
-    zero (the residual model's "copy the last frame"), so a trained thesis model's
-    encoder, ConvLSTMs and decoder carry over.
+    output to the residual or warp one keeps every weight but the skip conv's, which starts
+    at zero, and the warp head (new, zero): the model starts as "copy the last frame", and a
+    trained thesis model's encoder, ConvLSTMs and decoder carry over.
     """
     import hashlib
     from dataclasses import replace as dc_replace
@@ -350,10 +348,7 @@ def _train_tfm(fc: FrameCache, data: Path, out: Path, cfg: TrainConfig, device: 
     split = split_episodes(fc.episode_names, cfg.seed, cfg.val_fraction)
     scaler = fit_scaler(fc, split.train)
     tcfg = TFMConfig.from_dict(model_config) if model_config else TFMConfig()
-    if "output" not in model_config:
-        tcfg = replace(tcfg, output=cfg.output)
-    if "output_levels" not in model_config:
-        tcfg = replace(tcfg, output_levels=cfg.output_levels)
+    tcfg = replace(tcfg, **{k: getattr(cfg, k) for k in ("output", "output_levels") if k not in model_config})
     train_ds = WindowDataset(fc, split.train, scaler, tcfg.window, cfg.stride, cfg.contact_only)
     val_ds = WindowDataset(fc, split.val, scaler, tcfg.window, cfg.stride, cfg.contact_only)
     pool = list(train_ds.starts)
@@ -398,13 +393,14 @@ def _train_tfm(fc: FrameCache, data: Path, out: Path, cfg: TrainConfig, device: 
         with _autocast(device, cfg.bf16):
             return tfm_step_loss(model, frames, poses, tcfg.context, False)
 
-    # The bar to clear: the last context frame repeated, on the same validation windows.
-    with torch.no_grad():
-        base = [(float(torch.nn.functional.l1_loss(
-                    fr[:, tcfg.context - 1:tcfg.context].expand_as(fr[:, tcfg.context:]),
-                    fr[:, tcfg.context:])), int(fr.shape[0]))
-                 for fr, _, _ in windows_loader(val_ds, cfg.batch_size, False, 0)]
-    val_copy_last = sum(v * n for v, n in base) / max(1, sum(n for _, n in base))
+    def copy_last_step(batch: Any) -> Tensor:
+        """The bar to clear: the last context frame repeated, scored like the model."""
+        frames = batch[0]
+        target = frames[:, tcfg.context:]
+        return torch.nn.functional.l1_loss(frames[:, tcfg.context - 1:tcfg.context].expand_as(target), target)
+
+    val_copy_last = _run_epoch(copy_last_step, windows_loader(val_ds, cfg.batch_size, False, 0), False, model,
+                               None, cfg.clip_norm, False, "copy-last")
     log.info("copy-last baseline on the validation windows: L1 %.5f", val_copy_last)
     sizes = {"split": split.to_json(), "val_copy_last_l1": val_copy_last,
              "train_windows": min(len(pool), cfg.max_train_windows or len(pool)),
