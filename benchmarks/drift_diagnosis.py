@@ -18,6 +18,22 @@ at both ends) this reports, for k = 1, 5, 10:
 
 ``copy`` is the mean |true drift| (the error of predicting no drift). ``--clm DIR`` swaps in
 the CLM of another model folder (e.g. one trained on other data) to see what it changes.
+
+``--pair-train DIR`` asks whether the drift is in the 64x64 images at all, and whether a
+single-frame localiser can read it. On the labelled pushes of DIR (sim ground truth; never
+the evaluation folder) it trains, for ``--pair-steps`` Adam steps each:
+
+- ``pair``: a small CNN on *two* frames (each minus the reference, stacked: 6 channels)
+  giving s_b - s_a directly, for pairs 1-10 frames apart;
+- ``clm_pairwise``: the thesis's CLM architecture (one frame -> s) on the same push labels,
+  with the squared error of s on both frames of a pair plus the squared error of their
+  difference (x 30), i.e. trained to be consistent from frame to frame;
+
+(``--pair-save FILE`` keeps the pair localiser for ``benchmarks/pair_dfpc_trials.py``)
+(``--pair-load FILE`` scores a saved one on ``--model``'s TFM without training anything)
+and reports each one's drift read on the actual future frame and (``pair`` only) on the
+TFM's predicted frame, against the truth: correlation and the regression slope of the
+read drift on the true drift (1 = full size). Takes about 12 min on 2 cores at 2000 steps.
 """
 
 from __future__ import annotations
@@ -25,6 +41,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -92,6 +109,135 @@ def diagnose(model: Path, data: Path, clm_dir: Path | None = None, stride: int =
     return out
 
 
+PAIR_SCALE = 30.0  # drift in s is ~0.01-0.05: train on 30 x drift (and 10 x image differences)
+
+
+def _pair_net() -> Any:
+    from torch import nn
+
+    return nn.Sequential(  # (B, 6, 64, 64): two frames minus the reference -> (B, 1) scaled drift
+        nn.Conv2d(6, 32, 5, padding=2), nn.ReLU(),
+        nn.Conv2d(32, 32, 5, padding=2, stride=2), nn.ReLU(),  # (B, 32, 32, 32)
+        nn.Conv2d(32, 64, 3, padding=1, stride=2), nn.ReLU(),  # (B, 64, 16, 16)
+        nn.Conv2d(64, 64, 3, padding=1, stride=2), nn.ReLU(),  # (B, 64, 8, 8)
+        nn.Flatten(), nn.Linear(64 * 8 * 8, 128), nn.ReLU(), nn.Linear(128, 1))
+
+
+def _episodes(data: Path) -> list[tuple[Any, np.ndarray]]:
+    """Every episode as (frames minus its reference, (N, 3, 64, 64) tensor; s_true (N,))."""
+    import torch
+
+    from workstation.data.dataset import FrameCache
+
+    fc = FrameCache.build(data, None, progress=False)
+    out = []
+    for e in fc.episodes:
+        ref = np.asarray(fc.frames[e.reference], np.float32) / 255.0
+        frames = np.asarray(fc.frames[e.start:e.start + e.count], np.float32) / 255.0 - ref
+        out.append((torch.from_numpy(frames), np.asarray(fc.s_true[e.start:e.start + e.count], np.float64)))
+    return out
+
+
+def _pairs(episodes: list[tuple[Any, np.ndarray]], ks: Sequence[int]) -> list[tuple[int, int, int]]:
+    """(episode, t, k) for every pair of frames k apart with both in contact."""
+    return [(ei, t, k) for ei, (_, s) in enumerate(episodes) for k in ks for t in range(len(s) - k)
+            if np.isfinite(s[t]) and np.isfinite(s[t + k])]
+
+
+def _read_vs_truth(read: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    slope = float(np.polyfit(truth, read, 1)[0]) if len(truth) > 2 else float("nan")
+    return {"corr": _corr(read, truth), "slope": slope}
+
+
+def pair_study(model: Path, train: Path | None, data: Path, steps: int, stride: int,
+               threads: int, save: Path | None = None, load: Path | None = None) -> dict[str, Any]:
+    """Train the two localisers on ``train``'s pushes (or load the pair localiser from ``load``
+    and train nothing); score them on ``data``'s (see the docstring)."""
+    import torch
+
+    from workstation.data.dataset import FrameCache, WindowDataset
+    from workstation.models.clm import CLM
+    from workstation.models.folder import load_model_folder
+
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    tr, ev = (_episodes(train) if train is not None else []), _episodes(data)
+    p_tr, p_ev = _pairs(tr, range(1, 11)), _pairs(ev, (1, 5, 10))
+    if (load is None and not p_tr) or not p_ev:
+        raise SystemExit("--pair-train: no pairs of in-contact frames in the training or evaluation folder")
+    rng = np.random.default_rng(0)
+
+    def batch(eps: list[tuple[Any, np.ndarray]], pairs: list[tuple[int, int, int]],
+              idx: Sequence[int]) -> Any:
+        a = torch.stack([eps[pairs[i][0]][0][pairs[i][1]] for i in idx])
+        b = torch.stack([eps[pairs[i][0]][0][pairs[i][1] + pairs[i][2]] for i in idx])
+        sa = torch.tensor([eps[pairs[i][0]][1][pairs[i][1]] for i in idx], dtype=torch.float32)
+        sb = torch.tensor([eps[pairs[i][0]][1][pairs[i][1] + pairs[i][2]] for i in idx], dtype=torch.float32)
+        return a, b, sa, sb
+
+    pair, clm = _pair_net(), CLM()
+    opts = [torch.optim.Adam(pair.parameters(), 1e-3), torch.optim.Adam(clm.parameters(), 1e-3)]
+    if load is not None:
+        pair.load_state_dict(torch.load(load, weights_only=True))
+        steps = 0
+    for _ in range(steps):
+        a, b, sa, sb = batch(tr, p_tr, rng.integers(0, len(p_tr), 64).tolist())
+        drift = (sb - sa) * PAIR_SCALE
+        loss_pair = torch.nn.functional.smooth_l1_loss(pair(torch.cat([a, b], 1) * 10).squeeze(1), drift)
+        pa, pb = clm(torch.cat([a, b])).split(len(a))
+        loss_clm = ((pa - sa) ** 2).mean() + ((pb - sb) ** 2).mean() + \
+            PAIR_SCALE * (((pb - pa) - (sb - sa)) ** 2).mean()
+        for opt, loss in zip(opts, (loss_pair, loss_clm), strict=True):
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    pair.eval()
+    clm.eval()
+    if save is not None:
+        torch.save(pair.state_dict(), save)  # benchmarks/pair_dfpc_trials.py --pair FILE
+    out: dict[str, Any] = {"train": str(train), "loaded": str(load) if load else None, "steps": steps,
+                           "pairs_train": len(p_tr), "k": {}}
+    with torch.no_grad():
+        s_clm = [clm(frames).numpy().astype(np.float64) for frames, _ in ev]
+        for k in (1, 5, 10):
+            sel = [q for q in p_ev if q[2] == k]
+            truth = np.array([ev[e][1][t + k] - ev[e][1][t] for e, t, _ in sel])
+            read = np.concatenate([
+                pair(torch.cat([torch.stack([ev[e][0][t] for e, t, _ in sel[j:j + 512]]),
+                                torch.stack([ev[e][0][t + k] for e, t, _ in sel[j:j + 512]])], 1) * 10)
+                .squeeze(1).numpy() / PAIR_SCALE for j in range(0, len(sel), 512)])
+            clm_read = np.array([s_clm[e][t + k] - s_clm[e][t] for e, t, _ in sel])
+            out["k"][str(k)] = {"pairs": len(sel), "pair_on_actual": _read_vs_truth(read, truth),
+                                "clm_pairwise_on_actual": None if load else _read_vs_truth(clm_read, truth)}
+        # The pair localiser on the TFM's predictions: is the drift in the predicted frames?
+        bundle = load_model_folder(model)
+        tfm = bundle.tfm.eval()
+        cfg = tfm.config
+        c, h = cfg.context, cfg.horizon
+        fc = FrameCache.build(data, None, progress=False)
+        ds = WindowDataset(fc, fc.episode_names, bundle.scaler, cfg.window, stride)
+        ref_of = {e.name: e.reference for e in fc.episodes}
+        reads: dict[int, list[tuple[float, float]]] = {k: [] for k in (1, 5, 10) if k <= h}
+        for i in range(len(ds)):
+            frames, poses, s_true = ds[i]
+            tru = s_true.numpy().astype(np.float64)
+            if not np.isfinite(tru[c - 1]):
+                continue
+            row = ds.starts[i]
+            episode = next(e for e in fc.episodes if e.start <= row < e.start + e.count)
+            ref = torch.from_numpy(np.asarray(fc.frames[ref_of[episode.name]], np.float32) / 255.0)
+            pred = tfm(frames[None, :c], poses[None])[0] - ref  # (h, 3, H, W)
+            now = (frames[c - 1] - ref).expand_as(pred)
+            drift = pair(torch.cat([now, pred], 1) * 10).squeeze(1).numpy() / PAIR_SCALE  # (h,)
+            for k in reads:
+                if np.isfinite(tru[c - 1 + k]):
+                    reads[k].append((float(drift[k - 1]), tru[c - 1 + k] - tru[c - 1]))
+        for k, rows in reads.items():
+            r = np.asarray(rows, np.float64).reshape(-1, 2)
+            out["k"][str(k)]["pair_on_tfm"] = {"windows": len(r), **_read_vs_truth(r[:, 0], r[:, 1])}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", type=Path, required=True, help="model folder (TFM + CLM)")
@@ -99,11 +245,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--clm", type=Path, default=None, help="take the CLM from this model folder instead")
     p.add_argument("--stride", type=int, default=4)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--pair-train", type=Path, default=None,
+                   help="labelled pushes to train the pair localiser and the pairwise CLM on (see above)")
+    p.add_argument("--pair-steps", type=int, default=2000)
+    p.add_argument("--pair-save", type=Path, default=None, help="save the pair localiser's weights here")
+    p.add_argument("--pair-load", type=Path, default=None,
+                   help="score this saved pair localiser (no training) on --model's TFM")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
-    if args.stride < 1 or args.threads < 1:
-        p.error("--stride and --threads must be >= 1")
-    for path in (args.model, args.data) + ((args.clm,) if args.clm else ()):
+    if args.stride < 1 or args.threads < 1 or args.pair_steps < 1:
+        p.error("--stride, --threads and --pair-steps must be >= 1")
+    if args.pair_train is not None and args.pair_train.resolve() == args.data.resolve():
+        p.error("--pair-train must not be the evaluation folder --data")
+    if args.pair_load is not None and not args.pair_load.is_file():
+        p.error(f"{args.pair_load}: no such file")
+    extra = ((args.clm,) if args.clm else ()) + ((args.pair_train,) if args.pair_train else ())
+    for path in (args.model, args.data, *extra):
         if not path.is_dir():
             p.error(f"{path}: not a folder")
     r = diagnose(args.model, args.data, args.clm, args.stride, args.threads)
@@ -116,6 +273,18 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{k:>3} {v['copy']:8.4f} {v['truth_velocity']['corr']:15.3f} "
               f"{v['clm_on_actual']['corr']:16.3f} {tc['corr_vs_truth']:13.3f} "
               f"{tc['abs_error_vs_truth']:14.4f} {tc['mean_abs_predicted']:13.4f}")
+    if args.pair_train is not None or args.pair_load is not None:
+        pr = pair_study(args.model, args.pair_train, args.data, args.pair_steps, args.stride, args.threads,
+                        args.pair_save, args.pair_load)
+        r["pair_study"] = pr
+        where = f"loaded from {args.pair_load}" if args.pair_load else \
+            f"trained on the pushes of {args.pair_train} ({args.pair_steps} steps)"
+        print(f"\nlocalisers {where}; drift read vs true drift, corr (slope):")
+        print(f"{'k':>3} {'pair, actual':>16} {'pair, TFM pred':>16} {'CLM pairwise, actual':>22}")
+        for k, v in pr["k"].items():
+            cells = [v["pair_on_actual"], v.get("pair_on_tfm", {}), v["clm_pairwise_on_actual"]]
+            txt = [f"{x['corr']:.3f} ({x['slope']:.2f})" if x else "-" for x in cells]
+            print(f"{k:>3} {txt[0]:>16} {txt[1]:>16} {txt[2]:>22}")
     if args.json:
         args.json.write_text(json.dumps(r, indent=1) + "\n")
     return 0
