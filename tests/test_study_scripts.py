@@ -1,0 +1,61 @@
+"""The drift study scripts under benchmarks/ refuse bad command lines before doing any work."""
+
+from __future__ import annotations
+
+import importlib
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+BENCHMARKS = Path(__file__).resolve().parent.parent / "benchmarks"
+
+
+def _script(name: str) -> ModuleType:
+    if str(BENCHMARKS) not in sys.path:
+        sys.path.insert(0, str(BENCHMARKS))
+    return importlib.import_module(name)
+
+
+Capture = pytest.CaptureFixture[str]
+
+
+def test_drift_diagnosis_refuses_training_on_the_evaluation_folder(tmp_path: Path, capsys: Capture) -> None:
+    data = tmp_path / "eval"
+    data.mkdir()
+    with pytest.raises(SystemExit) as exc:
+        _script("drift_diagnosis").main(["--model", str(tmp_path), "--data", str(data),
+                                         "--pair-train", str(data)])
+    assert exc.value.code == 2
+    assert "--pair-train must not be the evaluation folder" in capsys.readouterr().err
+
+
+def test_drift_diagnosis_refuses_a_missing_pair_file(tmp_path: Path, capsys: Capture) -> None:
+    with pytest.raises(SystemExit) as exc:
+        _script("drift_diagnosis").main(["--model", str(tmp_path), "--data", str(tmp_path),
+                                         "--pair-load", str(tmp_path / "nope.pt")])
+    assert exc.value.code == 2
+    assert "nope.pt: no such file" in capsys.readouterr().err
+
+
+def test_pair_trials_refuse_bad_scales_and_missing_weights(tmp_path: Path, capsys: Capture) -> None:
+    weights = tmp_path / "pair.pt"
+    weights.write_bytes(b"")
+    trials = _script("pair_dfpc_trials")
+    with pytest.raises(SystemExit) as exc:
+        trials.main(["--pair", str(weights), "--scales", "1,x"])
+    assert exc.value.code == 2 and "--scales" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        trials.main(["--pair", str(tmp_path / "missing.pt")])
+    assert exc.value.code == 2 and "missing.pt: no such file" in capsys.readouterr().err
+
+
+def test_drift_finetune_refuses_bad_numbers(tmp_path: Path, capsys: Capture) -> None:
+    weights = tmp_path / "pair.pt"
+    weights.write_bytes(b"")
+    with pytest.raises(SystemExit) as exc:
+        _script("drift_finetune").main(["--pair", str(weights), "--data", str(tmp_path), "--out",
+                                        str(tmp_path / "out"), "--epochs", "0"])
+    assert exc.value.code == 2 and "--epochs" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
