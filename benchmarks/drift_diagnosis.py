@@ -55,7 +55,9 @@ def _corr(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def diagnose(model: Path, data: Path, clm_dir: Path | None = None, stride: int = 4,
-             threads: int = 1) -> dict[str, Any]:
+             threads: int = 1, pair: Any = None) -> dict[str, Any]:
+    """The CLM links of the table above; with ``pair`` (a pair localiser) also its reading of the
+    TFM's predicted frames, in the same pass over the windows (``pair_on_tfm``)."""
     import torch
 
     from workstation.data.dataset import FrameCache, WindowDataset
@@ -69,19 +71,19 @@ def diagnose(model: Path, data: Path, clm_dir: Path | None = None, stride: int =
     c, h = cfg.context, cfg.horizon
     fc = FrameCache.build(data, None, progress=False)
     ds = WindowDataset(fc, fc.episode_names, bundle.scaler, cfg.window, stride)
-    ref_of = {e.name: e.reference for e in fc.episodes}
-    s_ctx, s_act, s_pred, s_true = [], [], [], []
+    s_ctx, s_act, s_pred, s_true, pair_pred = [], [], [], [], []
     with torch.no_grad():
         for i in range(len(ds)):
             frames, poses, truth = ds[i]
-            row = ds.starts[i]
-            episode = next(e for e in fc.episodes if e.start <= row < e.start + e.count)
-            ref = torch.from_numpy(np.asarray(fc.frames[ref_of[episode.name]], np.float32) / 255.0)
+            ref = torch.from_numpy(fc.reference_image(ds.starts[i]))
             pred = tfm(frames[None, :c], poses[None])[0]  # (h, 3, H, W)
             s_ctx.append(clm(frames[:c] - ref).numpy())
             s_act.append(clm(frames[c:] - ref).numpy())
             s_pred.append(clm(pred - ref).numpy())
             s_true.append(truth.numpy())
+            if pair is not None:
+                now = (frames[c - 1] - ref).expand_as(pred)
+                pair_pred.append(_pair_read(pair, now, pred - ref))  # (h,)
     ctx, act, prd, tru = (np.asarray(x, np.float64) for x in (s_ctx, s_act, s_pred, s_true))
     ok = np.isfinite(tru[:, 0]) & np.isfinite(tru[:, c - 1]) & np.isfinite(tru[:, -1])
     if not ok.any():
@@ -106,6 +108,16 @@ def diagnose(model: Path, data: Path, clm_dir: Path | None = None, stride: int =
                              "abs_error_vs_truth": float(np.abs(d_pred - drift).mean()),
                              "mean_abs_predicted": float(np.abs(d_pred).mean())},
         }
+    if pair is not None:
+        # Every window in contact at t and t + k (not only those in contact throughout).
+        read = np.asarray(pair_pred, np.float64)  # (windows, h)
+        out["pair_on_tfm"] = {}
+        for k in (1, 5, 10):
+            if k > h:
+                continue
+            sel = np.isfinite(tru[:, c - 1]) & np.isfinite(tru[:, c - 1 + k])
+            out["pair_on_tfm"][str(k)] = {"windows": int(sel.sum()), **_read_vs_truth(
+                read[sel, k - 1], tru[sel, c - 1 + k] - tru[sel, c - 1])}
     return out
 
 
@@ -149,15 +161,21 @@ def _read_vs_truth(read: np.ndarray, truth: np.ndarray) -> dict[str, float]:
     return {"corr": _corr(read, truth), "slope": slope}
 
 
-def pair_study(model: Path, train: Path | None, data: Path, steps: int, stride: int,
-               threads: int, save: Path | None = None, load: Path | None = None) -> dict[str, Any]:
-    """Train the two localisers on ``train``'s pushes (or load the pair localiser from ``load``
-    and train nothing); score them on ``data``'s (see the docstring)."""
+def _pair_read(pair: Any, a: Any, b: Any) -> np.ndarray:
+    """The pair localiser's drift s_b - s_a for frames a, b (each minus the reference; (N, 3, H, W))."""
     import torch
 
-    from workstation.data.dataset import FrameCache, WindowDataset
+    return pair(torch.cat([a, b], 1) * 10).squeeze(1).numpy().astype(np.float64) / PAIR_SCALE
+
+
+def pair_study(train: Path | None, data: Path, steps: int, threads: int, save: Path | None = None,
+               load: Path | None = None) -> tuple[Any, dict[str, Any]]:
+    """Train the two localisers on ``train``'s pushes (or load the pair localiser from ``load``
+    and train nothing); score them on ``data``'s actual frames (see the docstring). Returns the
+    pair localiser (for :func:`diagnose`'s ``pair``) and the scores."""
+    import torch
+
     from workstation.models.clm import CLM
-    from workstation.models.folder import load_model_folder
 
     torch.set_num_threads(threads)
     torch.manual_seed(0)
@@ -175,67 +193,44 @@ def pair_study(model: Path, train: Path | None, data: Path, steps: int, stride: 
         sb = torch.tensor([eps[pairs[i][0]][1][pairs[i][1] + pairs[i][2]] for i in idx], dtype=torch.float32)
         return a, b, sa, sb
 
-    pair, clm = _pair_net(), CLM()
-    opts = [torch.optim.Adam(pair.parameters(), 1e-3), torch.optim.Adam(clm.parameters(), 1e-3)]
+    pair = _pair_net()
+    clm = None
     if load is not None:
         pair.load_state_dict(torch.load(load, weights_only=True))
         steps = 0
-    for _ in range(steps):
-        a, b, sa, sb = batch(tr, p_tr, rng.integers(0, len(p_tr), 64).tolist())
-        drift = (sb - sa) * PAIR_SCALE
-        loss_pair = torch.nn.functional.smooth_l1_loss(pair(torch.cat([a, b], 1) * 10).squeeze(1), drift)
-        pa, pb = clm(torch.cat([a, b])).split(len(a))
-        loss_clm = ((pa - sa) ** 2).mean() + ((pb - sb) ** 2).mean() + \
-            PAIR_SCALE * (((pb - pa) - (sb - sa)) ** 2).mean()
-        for opt, loss in zip(opts, (loss_pair, loss_clm), strict=True):
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
+    else:
+        clm = CLM()
+        opts = [torch.optim.Adam(pair.parameters(), 1e-3), torch.optim.Adam(clm.parameters(), 1e-3)]
+        for _ in range(steps):
+            a, b, sa, sb = batch(tr, p_tr, rng.integers(0, len(p_tr), 64).tolist())
+            drift = (sb - sa) * PAIR_SCALE
+            loss_pair = torch.nn.functional.smooth_l1_loss(pair(torch.cat([a, b], 1) * 10).squeeze(1), drift)
+            pa, pb = clm(torch.cat([a, b])).split(len(a))
+            loss_clm = ((pa - sa) ** 2).mean() + ((pb - sb) ** 2).mean() + \
+                PAIR_SCALE * (((pb - pa) - (sb - sa)) ** 2).mean()
+            for opt, loss in zip(opts, (loss_pair, loss_clm), strict=True):
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
     pair.eval()
-    clm.eval()
     if save is not None:
         torch.save(pair.state_dict(), save)  # benchmarks/pair_dfpc_trials.py --pair FILE
     out: dict[str, Any] = {"train": str(train), "loaded": str(load) if load else None, "steps": steps,
                            "pairs_train": len(p_tr), "k": {}}
     with torch.no_grad():
-        s_clm = [clm(frames).numpy().astype(np.float64) for frames, _ in ev]
+        s_clm = None if clm is None else [clm.eval()(frames).numpy().astype(np.float64) for frames, _ in ev]
         for k in (1, 5, 10):
             sel = [q for q in p_ev if q[2] == k]
             truth = np.array([ev[e][1][t + k] - ev[e][1][t] for e, t, _ in sel])
             read = np.concatenate([
-                pair(torch.cat([torch.stack([ev[e][0][t] for e, t, _ in sel[j:j + 512]]),
-                                torch.stack([ev[e][0][t + k] for e, t, _ in sel[j:j + 512]])], 1) * 10)
-                .squeeze(1).numpy() / PAIR_SCALE for j in range(0, len(sel), 512)])
-            clm_read = np.array([s_clm[e][t + k] - s_clm[e][t] for e, t, _ in sel])
+                _pair_read(pair, torch.stack([ev[e][0][t] for e, t, _ in sel[j:j + 512]]),
+                           torch.stack([ev[e][0][t + k] for e, t, _ in sel[j:j + 512]]))
+                for j in range(0, len(sel), 512)])
+            clm_read = None if s_clm is None else \
+                _read_vs_truth(np.array([s_clm[e][t + k] - s_clm[e][t] for e, t, _ in sel]), truth)
             out["k"][str(k)] = {"pairs": len(sel), "pair_on_actual": _read_vs_truth(read, truth),
-                                "clm_pairwise_on_actual": None if load else _read_vs_truth(clm_read, truth)}
-        # The pair localiser on the TFM's predictions: is the drift in the predicted frames?
-        bundle = load_model_folder(model)
-        tfm = bundle.tfm.eval()
-        cfg = tfm.config
-        c, h = cfg.context, cfg.horizon
-        fc = FrameCache.build(data, None, progress=False)
-        ds = WindowDataset(fc, fc.episode_names, bundle.scaler, cfg.window, stride)
-        ref_of = {e.name: e.reference for e in fc.episodes}
-        reads: dict[int, list[tuple[float, float]]] = {k: [] for k in (1, 5, 10) if k <= h}
-        for i in range(len(ds)):
-            frames, poses, s_true = ds[i]
-            tru = s_true.numpy().astype(np.float64)
-            if not np.isfinite(tru[c - 1]):
-                continue
-            row = ds.starts[i]
-            episode = next(e for e in fc.episodes if e.start <= row < e.start + e.count)
-            ref = torch.from_numpy(np.asarray(fc.frames[ref_of[episode.name]], np.float32) / 255.0)
-            pred = tfm(frames[None, :c], poses[None])[0] - ref  # (h, 3, H, W)
-            now = (frames[c - 1] - ref).expand_as(pred)
-            drift = pair(torch.cat([now, pred], 1) * 10).squeeze(1).numpy() / PAIR_SCALE  # (h,)
-            for k in reads:
-                if np.isfinite(tru[c - 1 + k]):
-                    reads[k].append((float(drift[k - 1]), tru[c - 1 + k] - tru[c - 1]))
-        for k, rows in reads.items():
-            r = np.asarray(rows, np.float64).reshape(-1, 2)
-            out["k"][str(k)]["pair_on_tfm"] = {"windows": len(r), **_read_vs_truth(r[:, 0], r[:, 1])}
-    return out
+                                "clm_pairwise_on_actual": clm_read}
+    return pair, out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -263,7 +258,11 @@ def main(argv: list[str] | None = None) -> int:
     for path in (args.model, args.data, *extra):
         if not path.is_dir():
             p.error(f"{path}: not a folder")
-    r = diagnose(args.model, args.data, args.clm, args.stride, args.threads)
+    pair, pr = None, None
+    if args.pair_train is not None or args.pair_load is not None:
+        pair, pr = pair_study(args.pair_train, args.data, args.pair_steps, args.threads,
+                              args.pair_save, args.pair_load)
+    r = diagnose(args.model, args.data, args.clm, args.stride, args.threads, pair)
     print(f"{r['windows_in_contact']} windows in contact; "
           f"CLM |s_hat - s| on frame t: {r['clm_abs_error_now']:.4f}")
     print(f"{'k':>3} {'|drift|':>8} {'truth vel corr':>15} {'CLM-actual corr':>16} {'TFM+CLM corr':>13} "
@@ -273,9 +272,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{k:>3} {v['copy']:8.4f} {v['truth_velocity']['corr']:15.3f} "
               f"{v['clm_on_actual']['corr']:16.3f} {tc['corr_vs_truth']:13.3f} "
               f"{tc['abs_error_vs_truth']:14.4f} {tc['mean_abs_predicted']:13.4f}")
-    if args.pair_train is not None or args.pair_load is not None:
-        pr = pair_study(args.model, args.pair_train, args.data, args.pair_steps, args.stride, args.threads,
-                        args.pair_save, args.pair_load)
+    if pr is not None:
+        for k, v in r.pop("pair_on_tfm").items():
+            pr["k"][k]["pair_on_tfm"] = v
         r["pair_study"] = pr
         where = f"loaded from {args.pair_load}" if args.pair_load else \
             f"trained on the pushes of {args.pair_train} ({args.pair_steps} steps)"

@@ -70,12 +70,6 @@ def main(argv: list[str] | None = None) -> int:
     split = split_episodes(fc.episode_names, 0, 0.1)
     ds = WindowDataset(fc, split.train, bundle.scaler, tfm.config.window, 4)
     pool = list(ds.starts)
-    reference = {e.start: np.asarray(fc.frames[e.reference], np.float32) / 255.0 for e in fc.episodes}
-    starts = sorted(reference)
-
-    def ref_of(row: int) -> np.ndarray:
-        return reference[starts[int(np.searchsorted(starts, row, side="right")) - 1]]
-
     opt = torch.optim.Adam(tfm.parameters(), args.lr)
     for epoch in range(1, args.epochs + 1):
         t0 = time.monotonic()
@@ -88,7 +82,8 @@ def main(argv: list[str] | None = None) -> int:
             items = [ds[i] for i in rows]
             frames = torch.stack([x[0] for x in items])  # (B, c+h, 3, H, W)
             poses = torch.stack([x[1] for x in items])
-            ref = torch.from_numpy(np.stack([ref_of(ds.starts[i]) for i in rows]))[:, None]  # (B, 1, 3, H, W)
+            refs = np.stack([fc.reference_image(ds.starts[i]) for i in rows])
+            ref = torch.from_numpy(refs)[:, None]  # (B, 1, 3, H, W)
             with torch.autocast("cpu", dtype=torch.bfloat16):
                 pred = tfm(frames, poses).float()  # (B, h, 3, H, W)
                 l1 = torch.nn.functional.l1_loss(pred, frames[:, c:])

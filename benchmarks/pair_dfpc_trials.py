@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from drift_diagnosis import PAIR_SCALE, _pair_net
+from drift_diagnosis import _pair_net, _pair_read
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -54,21 +54,19 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from workstation.control.loop import PredictionRequest, SHatPrediction
+    from workstation.control.loop import ModelSHat, PredictionRequest, SHatPrediction
     from workstation.experiment.config import ExperimentConfig
     from workstation.experiment.gains import control_configs
     from workstation.experiment.results import plan_trials
     from workstation.experiment.runner import load_models, run_trial
-    from workstation.live.models import DEFAULT_MODEL_DIR
-    from workstation.models.folder import load_model_folder
 
     torch.set_num_threads(1)
     pair = _pair_net()
     pair.load_state_dict(torch.load(args.pair, weights_only=True))
     pair.eval()
     models = load_models(args.model)
-    predictor = models.locator  # the exported predictor: CLM for s_t, TFM for the frames
-    scaler = load_model_folder(args.model or DEFAULT_MODEL_DIR).scaler
+    assert isinstance(models.s_hat, ModelSHat)
+    predictor, scaler = models.s_hat.predictor, models.s_hat.scaler  # exported TFM + CLM; pose scaler
 
     class PairSHat:
         def __init__(self, scale: float) -> None:
@@ -76,13 +74,13 @@ def main(argv: list[str] | None = None) -> int:
 
         def __call__(self, req: PredictionRequest) -> SHatPrediction:
             poses = np.asarray(scaler.transform(req.poses), np.float32)
-            out = predictor.step(req.frames, poses, req.reference)  # the ExportedPredictor
+            out = predictor.step(req.frames, poses, req.reference)  # live_load_models gives a step()
             ref = torch.from_numpy(req.reference)
             pred = torch.from_numpy(np.asarray(out.pred, np.float32)) - ref  # (h, 3, H, W)
             now = (torch.from_numpy(req.frames[-1]) - ref).expand_as(pred)
             with torch.no_grad():
-                drift = pair(torch.cat([now, pred], 1) * 10).squeeze(1).numpy() / PAIR_SCALE
-            return SHatPrediction(out.s_now + self.scale * drift.astype(float), np.asarray(out.pred))
+                drift = _pair_read(pair, now, pred)  # (h,)
+            return SHatPrediction(out.s_now + self.scale * drift, np.asarray(out.pred))
 
     ctrl, contact = control_configs(None)
     cfg = ExperimentConfig()

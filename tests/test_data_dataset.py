@@ -49,6 +49,19 @@ def test_cache_matches_the_episodes(cache: FrameCache) -> None:
     assert again.index["signature"] == cache.index["signature"]
 
 
+def test_reference_image_is_the_episode_s_own_no_contact_frame(cache: FrameCache) -> None:
+    for e in (cache.episodes[0], cache.episodes[3]):
+        want = cache.frames[e.reference].astype(np.float32) / 255.0
+        for row in (e.start, e.start + e.count // 2, e.start + e.count - 1):
+            got = cache.reference_image(row)
+            assert got.dtype == np.float32 and got.shape == (3, 64, 64)
+            np.testing.assert_array_equal(got, want)
+    total = sum(e.count for e in cache.episodes)
+    for row in (-1, total):
+        with pytest.raises(IndexError, match=f"row {row} is in no episode"):
+            cache.reference_image(row)
+
+
 def test_split_by_episode_is_seeded_and_disjoint(cache: FrameCache) -> None:
     names = cache.episode_names
     a = split_episodes(names, seed=3, val_fraction=0.2, test_fraction=0.2)

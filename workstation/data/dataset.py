@@ -165,6 +165,13 @@ class FrameCache:
                 return e
         raise KeyError(name)
 
+    def reference_image(self, row: int) -> npt.NDArray[np.float32]:
+        """The no-contact reference frame (3, H, W) in [0, 1] of the episode holding frame ``row``."""
+        for e in self.episodes:
+            if e.start <= row < e.start + e.count:
+                return np.asarray(self.frames[e.reference], np.float32) / np.float32(255.0)
+        raise IndexError(f"row {row} is in no episode of {self.folder}")
+
     @staticmethod
     def default_folder(data: Path) -> Path:
         return data / f".cache-{IMAGE_SIZE}"
