@@ -89,3 +89,47 @@ def test_sim_calibration_set(tmp_path: Path) -> None:
     # 3 locations 5 mm apart round the middle of the 60 mm finger: 25, 30, 35 mm.
     np.testing.assert_allclose(sorted(set(np.round(s, 6))), [25 / 60, 30 / 60, 35 / 60], atol=1e-6)
     assert all(not np.isfinite(fc.s_true[e.reference]) for e in fc.episodes)
+
+
+def test_servo_episodes_are_closed_loop_and_leave_open_loop_plans_alone(tmp_path: Path) -> None:
+    from dataclasses import replace
+
+    from protocol.messages import PushSpec
+    from workstation.data.dataset import FrameCache
+    from workstation.data.sim_record import SimRecordConfig, plan_episode, record_sim_episode
+
+    open_cfg, servo_cfg = SimRecordConfig(), SimRecordConfig(servo_fraction=1.0)
+    for i in range(4):
+        a, b = plan_episode(open_cfg, 7, i), plan_episode(servo_cfg, 7, i)
+        assert a.servo_kp == 0.0 and a.meta()["yaw_servo"] is None
+        assert replace(b, servo_kp=0.0, servo_kd=0.0, servo_noise=0.0, servo_noise_seed=0) == a
+        assert servo_cfg.servo_kp_range[0] <= b.servo_kp <= servo_cfg.servo_kp_range[1]
+    # One stem, one linear push, no random yaw: with the servo and without.
+    base = replace(plan_episode(open_cfg, 7, 0), scene="single", zone=2, direction=1, yaw_amplitude_rad_s=0.0,
+                   push=PushSpec("linear", 0.05, 2.0, 1))
+    runs = {"open": base, "servo": replace(base, servo_kp=10.0, servo_kd=1.0)}
+    for name, plan in runs.items():
+        meta = record_sim_episode(tmp_path / "data" / f"ep-{name}", plan, open_cfg, 7)
+        assert meta["controller"] == ("pd-servo+yaw-perturbation" if name == "servo" else
+                                      "open-loop+yaw-perturbation")
+    fc = FrameCache.build(tmp_path / "data")
+    disp, yaw = {}, {}
+    for name in runs:
+        e = fc.episode(f"ep-{name}")
+        s = fc.s_true[e.start:e.start + e.count]
+        disp[name] = float(np.nanmax(s) - np.nanmin(s))
+        yaw[name] = float(np.ptp(fc.poses[e.start:e.start + e.count, 3]))
+    assert yaw["open"] < 1e-3 < 0.2 < yaw["servo"]  # the servo turned the wrist, open loop did not
+    assert disp["servo"] < 0.5 * disp["open"]  # and held the stem closer to where it touched
+
+
+def test_record_rejects_a_bad_servo_fraction(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["record", "--backend", "sim", "--servo-fraction", "1.5", "--out", str(tmp_path)]) == 2
+    assert "servo_fraction" in capsys.readouterr().err
+    assert main(["record", "--backend", "sim", "--servo-fraction", "1", "--servo-kd", "5,2",
+                 "--out", str(tmp_path)]) == 2
+    assert "servo_kd_range" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["record", "--backend", "sim", "--servo-kp", "1", "--out", str(tmp_path)])
+    assert "expected MIN,MAX" in capsys.readouterr().err
+    assert not list(tmp_path.glob("ep-*"))  # nothing recorded on a bad command line

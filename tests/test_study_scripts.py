@@ -1,4 +1,4 @@
-"""The drift study scripts under benchmarks/ refuse bad command lines before doing any work."""
+"""The study scripts under benchmarks/ refuse bad command lines before doing any work."""
 
 from __future__ import annotations
 
@@ -59,3 +59,15 @@ def test_drift_finetune_refuses_bad_numbers(tmp_path: Path, capsys: Capture) -> 
                                         str(tmp_path / "out"), "--epochs", "0"])
     assert exc.value.code == 2 and "--epochs" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_gain_sweep_refuses_bad_grids_before_loading_a_model(tmp_path: Path, capsys: Capture) -> None:
+    sweep = _script("gain_sweep")
+    for argv, message in ((["--controller", "pd", "--kp", "1,x", "--kd", "1"], "--kp"),
+                          (["--controller", "pd", "--kp", "1", "--kd", "-1"], "--kd"),
+                          (["--controller", "dfpc", "--kp", "1", "--kd", "1", "--zones", "1,4"], "--zones"),
+                          (["--controller", "dfpc", "--kp", "1", "--kd", "1", "--model",
+                            str(tmp_path / "nope")], "not a folder")):
+        with pytest.raises(SystemExit) as exc:
+            sweep.main(argv)
+        assert exc.value.code == 2 and message in capsys.readouterr().err

@@ -48,6 +48,13 @@ def add_parser(subparsers: Any) -> None:
                    help="calibration (sim): random tangential force up to this x normal (0: pure presses)")
     p.add_argument("--distractor-fraction", type=float, default=0.5,
                    help="calibration (sim): share of presses with a second, lighter contact (0: none)")
+    p.add_argument("--servo-fraction", type=float, default=0.0,
+                   help="sim: share of closed-loop episodes, the yaw driven by the PD servo on the "
+                        "stem location plus the random sequence (default 0: open loop + random yaw)")
+    p.add_argument("--servo-kp", type=_range, default=None, metavar="MIN,MAX",
+                   help="sim: the servo's kp is drawn from this range per episode (default 4,20)")
+    p.add_argument("--servo-kd", type=_range, default=None, metavar="MIN,MAX",
+                   help="sim: the servo's kd is drawn from this range per episode (default 0.3,2.5)")
     p.add_argument("--finger-id", default="finger0")
     p.add_argument("--robot-id", default="panda0")
     p.add_argument("--jpeg-quality", type=int, default=90, help="sim: JPEG quality (edge agent default 90)")
@@ -65,6 +72,14 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_connection_args(p)
     p.set_defaults(func=run)
+
+
+def _range(text: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected MIN,MAX (two numbers), got {text!r}") from None
+    return lo, hi
 
 
 def _next_index(out: Path) -> int:
@@ -108,8 +123,10 @@ def _run_sim(args: argparse.Namespace, stop: threading.Event) -> int:
     from workstation.data.sim_record import EpisodeStats, SimRecordConfig, plan_episode, record_sim_episode
 
     try:
+        servo = {name: value for name, value in (("servo_kp_range", args.servo_kp),
+                                                 ("servo_kd_range", args.servo_kd)) if value is not None}
         cfg = SimRecordConfig(finger_id=args.finger_id, robot_id=args.robot_id,
-                              jpeg_quality=args.jpeg_quality)
+                              jpeg_quality=args.jpeg_quality, servo_fraction=args.servo_fraction, **servo)
     except ValueError as exc:
         raise ConfigError(f"record: {exc}") from None
     first = _next_index(args.out)

@@ -20,7 +20,7 @@ import logging
 import math
 import threading
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -58,6 +58,18 @@ class SimRecordConfig:
     yaw_free_fraction: float = 0.2  # share of episodes with no residual yaw at all
     yaw_band_hz: tuple[float, float] = (0.2, 1.5)  # frequencies of the smooth yaw sequence
     yaw_valid_for_ms: float = 100.0  # validity of each perturbation command, as a controller's
+    # Closed-loop episodes: the share of episodes whose residual yaw is the reactive PD servo
+    # (workstation.control PD, the bridge's 1 rad/s limit) holding the stem where it first
+    # touched, plus the random sequence above. Open-loop perturbations alone never reach the
+    # states a controller drives the finger into (a yaw held at the limit for half a second,
+    # the stem sliding back); a forward model has to have seen them. The servo reads the sim's
+    # true s plus white noise of the CLM's size; on a real finger the same data comes from
+    # recording while `tfm-workstation run --controller pd` runs.
+    servo_fraction: float = 0.0
+    servo_kp_range: tuple[float, float] = (4.0, 20.0)  # rad/s per unit of s, drawn per episode
+    servo_kd_range: tuple[float, float] = (0.3, 2.5)  # rad per unit of s
+    servo_noise_range: tuple[float, float] = (0.0, 0.03)  # sd of the noise on the s it reads
+    servo_on_frames: int = 3  # frames in contact before s_ref is taken (the tuned [contact] on_frames)
     settle_s: float = 0.25  # at rest before the push starts (no-contact reference frames)
     tail_s: float = 0.25  # after the push is done
 
@@ -68,11 +80,12 @@ class SimRecordConfig:
             raise ValueError(f"timestep_s must be in [1e-4, 0.01], got {self.timestep_s}")
         if not 1 <= self.jpeg_quality <= 100:
             raise ValueError(f"jpeg_quality must be in 1..100, got {self.jpeg_quality}")
-        for name in ("cluster_fraction", "circular_fraction", "yaw_free_fraction"):
+        for name in ("cluster_fraction", "circular_fraction", "yaw_free_fraction", "servo_fraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         for name in ("push_distance_m_range", "push_duration_s_range", "circular_rise_m_range",
-                     "circular_roll_rad_range", "yaw_band_hz"):
+                     "circular_roll_rad_range", "yaw_band_hz", "servo_kp_range", "servo_kd_range",
+                     "servo_noise_range"):
             lo, hi = getattr(self, name)
             if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo <= hi):
                 raise ValueError(f"{name} must be (min, max) with 0 <= min <= max, got {(lo, hi)}")
@@ -81,6 +94,8 @@ class SimRecordConfig:
                              f"got {self.yaw_rate_max_rad_s}")
         if self.settle_s < 0 or self.tail_s < 0:
             raise ValueError("settle_s and tail_s must be >= 0")
+        if self.servo_on_frames < 1:
+            raise ValueError(f"servo_on_frames must be >= 1, got {self.servo_on_frames}")
 
 
 @dataclass(frozen=True)
@@ -97,6 +112,11 @@ class EpisodePlan:
     yaw_freqs_hz: tuple[float, ...]
     yaw_phases_rad: tuple[float, ...]
     yaw_weights: tuple[float, ...]
+    # The PD servo of a closed-loop episode (servo_kp 0: none, the yaw is the random sequence only).
+    servo_kp: float = 0.0
+    servo_kd: float = 0.0
+    servo_noise: float = 0.0
+    servo_noise_seed: int = 0
 
     def yaw_rate(self, t_s: float, duration_s: float) -> float:
         """Smooth random residual yaw rate at push time t_s; zero at both ends of the push."""
@@ -116,7 +136,9 @@ class EpisodePlan:
                 "yaw_perturbation": {"amplitude_rad_s": self.yaw_amplitude_rad_s,
                                      "freqs_hz": list(self.yaw_freqs_hz),
                                      "phases_rad": list(self.yaw_phases_rad),
-                                     "weights": list(self.yaw_weights)}}
+                                     "weights": list(self.yaw_weights)},
+                "yaw_servo": {"kp": self.servo_kp, "kd": self.servo_kd, "noise_sd": self.servo_noise,
+                              "noise_seed": self.servo_noise_seed} if self.servo_kp > 0 else None}
 
 
 def plan_episode(cfg: SimRecordConfig, seed: int, index: int) -> EpisodePlan:
@@ -143,14 +165,53 @@ def plan_episode(cfg: SimRecordConfig, seed: int, index: int) -> EpisodePlan:
     weights = rng.uniform(-1.0, 1.0, n)
     weights = weights / max(float(np.abs(weights).sum()), 1e-9)  # |sum| <= 1: amplitude is the peak
     amp = 0.0 if free else u((0.2 * cfg.yaw_rate_max_rad_s, cfg.yaw_rate_max_rad_s))
-    return EpisodePlan(index=index, scene=scene, zone=zone, direction=direction,
+    plan = EpisodePlan(index=index, scene=scene, zone=zone, direction=direction,
                        scene_seed=int(rng.integers(0, 2**31 - 1)), push=push, yaw_amplitude_rad_s=amp,
                        yaw_freqs_hz=freqs, yaw_phases_rad=phases,
                        yaw_weights=tuple(float(w) for w in weights))
+    # The servo's draws come from their own stream, so a recording without servo episodes
+    # (servo_fraction 0, the default) plans exactly what it planned before the servo existed.
+    servo_rng = np.random.default_rng([seed, index, 0x5E])
+    if servo_rng.random() < cfg.servo_fraction:
+        plan = replace(plan, servo_kp=float(servo_rng.uniform(*cfg.servo_kp_range)),
+                       servo_kd=float(servo_rng.uniform(*cfg.servo_kd_range)),
+                       servo_noise=float(servo_rng.uniform(*cfg.servo_noise_range)),
+                       servo_noise_seed=int(servo_rng.integers(0, 2**31 - 1)))
+    return plan
 
 
 def _v3(v: Any) -> tuple[float, float, float]:
     return float(v[0]), float(v[1]), float(v[2])
+
+
+class _Servo:
+    """The reactive PD servo of a closed-loop episode, on the true s plus noise."""
+
+    def __init__(self, plan: EpisodePlan, cfg: SimRecordConfig) -> None:
+        from workstation.control.config import ControllerConfig
+        from workstation.control.controllers import PD
+
+        self.pd = PD(ControllerConfig(kind="pd", pd_kp=plan.servo_kp, pd_kd=plan.servo_kd,
+                                      max_rate_rad_s=1.0))
+        self.noise = plan.servo_noise
+        self.rng = np.random.default_rng(plan.servo_noise_seed)
+        self.direction = plan.push.direction
+        self.on_frames = cfg.servo_on_frames
+        self.in_contact_frames = 0
+        self.s_ref: float | None = None
+
+    def rate(self, t_s: float, s_true: float | None, orientation_xyzw: Any) -> float:
+        from workstation.control.controllers import ControlInput, stem_shift_sign
+
+        noise = float(self.rng.normal(0.0, self.noise)) if self.noise > 0 else 0.0
+        s = None if s_true is None else s_true + noise
+        self.in_contact_frames = self.in_contact_frames + 1 if s is not None else 0
+        if self.in_contact_frames < self.on_frames:
+            s = None
+        elif self.s_ref is None:
+            self.s_ref = s
+        sign = stem_shift_sign(orientation_xyzw, self.direction)
+        return self.pd.step(ControlInput(t_s, s is not None, s, self.s_ref, None, sign)).action_rad_s
 
 
 @dataclass
@@ -192,6 +253,9 @@ def record_sim_episode(folder: Path, plan: EpisodePlan, cfg: SimRecordConfig, se
     tail_steps = round(cfg.tail_s / cfg.timestep_s)
     max_steps = settle_steps + round(plan.push.duration_s * 1.5 / cfg.timestep_s) + tail_steps
     done_at: int | None = None
+    servo = _Servo(plan, cfg) if plan.servo_kp > 0 else None
+    if servo is not None:
+        meta["controller"] = "pd-servo+yaw-perturbation"
     with EpisodeWriter(folder, meta) as writer:
         for k in range(max_steps + 1):
             if stop is not None and stop.is_set():
@@ -223,6 +287,10 @@ def record_sim_episode(folder: Path, plan: EpisodePlan, cfg: SimRecordConfig, se
                 # about the current contact point (the middle of the finger without one).
                 if motion.phase == "pushing":
                     rate = plan.yaw_rate(motion.push_t_s, plan.push.duration_s)
+                    if servo is not None:
+                        s_now = float(truth.s) if truth.in_contact and truth.s is not None else None
+                        rate += servo.rate(sim_ns / 1e9, s_now, quat)
+                        rate = max(-limits.yaw_rate_rad_s, min(limits.yaw_rate_rad_s, rate))
                     pivot = float(min(max(truth.s, 0.0), 1.0)) if truth.s is not None else 0.5
                     watchdog.submit(YawCommand(robot_id=cfg.robot_id, seq=cmd_seq, stamp_wall_ns=stamp,
                                                yaw_rate_rad_s=rate, pivot=pivot,

@@ -1,0 +1,141 @@
+"""Grid of controller gains on a tuning seed: single stem, linear push, zones 1-3.
+
+    .venv/bin/python benchmarks/gain_sweep.py --controller pd --kp 7,10,14 --kd 1,2,3
+    .venv/bin/python benchmarks/gain_sweep.py --controller dfpc --model runs/closed \\
+        --kp 0.7,1,1.3 --kd 0.1,0.2,0.3 --json sweep.json
+
+How ``workstation/experiment/tuned.toml`` is chosen. Every (kp, kd) pair runs the same
+trials as ``tfm-workstation experiment --trajectories linear --scenes single --zones 1,2,3``
+(same scenes per seed for every setting, the lockstep sim, the experiment's metrics and
+latency model), with the other gains from tuned.toml. For d-FPC kp and kd are the
+per-horizon-step gains (one value for every step, or spread by ``--profile``;
+``dfpc-oracle`` runs d-FPC on the oracle forward model). Prints mean max displacement and slip
+instances per zone and a score, the two thesis metrics weighted equally, each as a share of
+open loop's on the same scenes (mean over zones of slips / open-loop slips + max
+displacement / open-loop max displacement; lower is better, open loop scores 2), and writes
+them with ``--json``. The setting with the lowest score is the one to take. Use a seed the
+reported tables never use (101); the gains picked here then run on the evaluation seed with
+``experiment``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+PROFILES = ("uniform", "ramp", "late")
+
+
+def spread(value: float, horizon: int, profile: str) -> tuple[float, ...]:
+    """Per-step gains over ``horizon`` steps that sum to ``horizon * value``."""
+    if profile == "uniform":
+        return (value,)
+    if profile == "ramp":
+        w = np.arange(1, horizon + 1, dtype=float)
+    else:
+        w = (np.arange(1, horizon + 1) > horizon // 2).astype(float)
+    return tuple(float(v) for v in value * horizon * w / w.sum())
+
+
+def _floats(text: str, name: str, p: argparse.ArgumentParser) -> list[float]:
+    try:
+        values = [float(x) for x in text.split(",")]
+    except ValueError:
+        p.error(f"--{name}: expected comma-separated numbers, got {text!r}")
+    if not values or not all(np.isfinite(values)) or min(values) < 0:
+        p.error(f"--{name}: expected finite numbers >= 0, got {text!r}")
+    return values
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--controller", choices=("pd", "dfpc", "dfpc-oracle"), required=True)
+    p.add_argument("--profile", choices=PROFILES, default="uniform",
+                   help="d-FPC: how kp and kd spread over the horizon steps, each summing to h x the "
+                        "value given (uniform: the same at every step; ramp: in proportion to i; "
+                        "late: only the second half of the horizon)")
+    p.add_argument("--kp", required=True, help="comma-separated kp values")
+    p.add_argument("--kd", required=True, help="comma-separated kd values")
+    p.add_argument("--model", type=Path, default=None, help="model folder (default: the shipped one)")
+    p.add_argument("--seed", type=int, default=101)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--zones", default="1,2,3")
+    p.add_argument("--json", type=Path, default=None)
+    args = p.parse_args(argv)
+    kps, kds = _floats(args.kp, "kp", p), _floats(args.kd, "kd", p)
+    try:
+        zones = [int(z) for z in args.zones.split(",")]
+    except ValueError:
+        p.error(f"--zones: expected comma-separated zones, got {args.zones!r}")
+    if not set(zones) <= {1, 2, 3}:
+        p.error(f"--zones: zones are 1, 2, 3, got {args.zones!r}")
+    if not 1 <= args.repeats <= 50:
+        p.error("--repeats must be 1..50")
+    if args.model is not None and not args.model.is_dir():
+        p.error(f"--model {args.model}: not a folder")
+    if len(kps) * len(kds) > 64:
+        p.error("at most 64 settings a sweep")
+
+    import torch
+
+    from workstation.experiment.config import ExperimentConfig
+    from workstation.experiment.gains import control_configs
+    from workstation.experiment.results import plan_trials
+    from workstation.experiment.runner import load_models, run_trial
+
+    torch.set_num_threads(1)
+    models = load_models(args.model)
+    ctrl, contact = control_configs(None)
+    cfg = ExperimentConfig()
+    specs = plan_trials(args.seed, [args.controller], ["linear"], ["single"], zones, args.repeats)
+    def cells(controller: str, c: Any) -> dict[str, dict[str, float]]:
+        out = {}
+        for zone in zones:
+            ms = [run_trial(replace(sp, controller=controller), cfg, models, c, contact).metrics
+                  for sp in specs if sp.zone == zone]
+            out[str(zone)] = {"max_disp_mean": float(np.mean([m.max_disp for m in ms])),
+                              "slips_mean": float(np.mean([m.slips for m in ms])), "trials": len(ms)}
+        return out
+
+    open_loop = cells("open-loop", ctrl)
+
+    def score(zs: dict[str, dict[str, float]]) -> float:
+        return float(np.mean([zs[z]["slips_mean"] / open_loop[z]["slips_mean"]
+                              + zs[z]["max_disp_mean"] / open_loop[z]["max_disp_mean"] for z in zs]))
+
+    def line(zs: dict[str, dict[str, float]]) -> str:
+        return "  ".join(f"z{z} {v['max_disp_mean']:.4f} / {v['slips_mean']:4.1f}" for z, v in zs.items())
+
+    print(f"open loop: {line(open_loop)}", flush=True)
+    rows: list[dict[str, Any]] = []
+    for kp, kd in itertools.product(kps, kds):
+        gains = ({"pd_kp": kp, "pd_kd": kd} if args.controller == "pd"
+                 else {"dfpc_kp": spread(kp, models.horizon, args.profile),
+                       "dfpc_kd": spread(kd, models.horizon, args.profile)})
+        c = replace(ctrl, **gains)
+        t0 = time.perf_counter()
+        zs = cells(args.controller, c)
+        rows.append({"kp": kp, "kd": kd, "zones": zs, "score": score(zs)})
+        print(f"{args.controller} kp {kp:g} kd {kd:g}: {line(zs)}  score {rows[-1]['score']:.3f}  "
+              f"({time.perf_counter() - t0:.0f} s)", flush=True)
+    best = min(rows, key=lambda r: r["score"])
+    print(f"lowest score: kp {best['kp']:g} kd {best['kd']:g} ({best['score']:.3f})")
+    if args.json:
+        out = {"controller": args.controller, "profile": args.profile, "seed": args.seed,
+               "repeats": args.repeats,
+               "model": str(args.model or "default"), "open_loop": open_loop, "rows": rows,
+               "best": {"kp": best["kp"], "kd": best["kd"], "score": best["score"]}}
+        args.json.write_text(json.dumps(out, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
