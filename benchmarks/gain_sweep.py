@@ -88,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from workstation.experiment.config import ExperimentConfig
     from workstation.experiment.gains import control_configs
-    from workstation.experiment.results import plan_trials
+    from workstation.experiment.results import cell_rows, plan_trials
     from workstation.experiment.runner import load_models, run_trial
 
     torch.set_num_threads(1)
@@ -96,23 +96,19 @@ def main(argv: list[str] | None = None) -> int:
     ctrl, contact = control_configs(None)
     cfg = ExperimentConfig()
     specs = plan_trials(args.seed, [args.controller], ["linear"], ["single"], zones, args.repeats)
-    def cells(controller: str, c: Any) -> dict[str, dict[str, float]]:
-        out = {}
-        for zone in zones:
-            ms = [run_trial(replace(sp, controller=controller), cfg, models, c, contact).metrics
-                  for sp in specs if sp.zone == zone]
-            out[str(zone)] = {"max_disp_mean": float(np.mean([m.max_disp for m in ms])),
-                              "slips_mean": float(np.mean([m.slips for m in ms])), "trials": len(ms)}
-        return out
+    def cells(controller: str, c: Any) -> dict[str, dict[str, Any]]:
+        """Per zone: the experiment's own cell row (mean max displacement, mean slips, ...)."""
+        results = [run_trial(replace(sp, controller=controller), cfg, models, c, contact) for sp in specs]
+        return {str(row["zone"]): row for row in cell_rows(results)}
 
     open_loop = cells("open-loop", ctrl)
 
-    def score(zs: dict[str, dict[str, float]]) -> float:
-        return float(np.mean([zs[z]["slips_mean"] / open_loop[z]["slips_mean"]
+    def score(zs: dict[str, dict[str, Any]]) -> float:
+        return float(np.mean([zs[z]["slip_mean"] / open_loop[z]["slip_mean"]
                               + zs[z]["max_disp_mean"] / open_loop[z]["max_disp_mean"] for z in zs]))
 
-    def line(zs: dict[str, dict[str, float]]) -> str:
-        return "  ".join(f"z{z} {v['max_disp_mean']:.4f} / {v['slips_mean']:4.1f}" for z, v in zs.items())
+    def line(zs: dict[str, dict[str, Any]]) -> str:
+        return "  ".join(f"z{z} {v['max_disp_mean']:.4f} / {v['slip_mean']:4.1f}" for z, v in zs.items())
 
     print(f"open loop: {line(open_loop)}", flush=True)
     rows: list[dict[str, Any]] = []

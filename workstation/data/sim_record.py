@@ -187,12 +187,12 @@ def _v3(v: Any) -> tuple[float, float, float]:
 class _Servo:
     """The reactive PD servo of a closed-loop episode, on the true s plus noise."""
 
-    def __init__(self, plan: EpisodePlan, cfg: SimRecordConfig) -> None:
+    def __init__(self, plan: EpisodePlan, cfg: SimRecordConfig, max_rate_rad_s: float) -> None:
         from workstation.control.config import ControllerConfig
         from workstation.control.controllers import PD
 
         self.pd = PD(ControllerConfig(kind="pd", pd_kp=plan.servo_kp, pd_kd=plan.servo_kd,
-                                      max_rate_rad_s=1.0))
+                                      max_rate_rad_s=max_rate_rad_s))
         self.noise = plan.servo_noise
         self.rng = np.random.default_rng(plan.servo_noise_seed)
         self.direction = plan.push.direction
@@ -253,7 +253,7 @@ def record_sim_episode(folder: Path, plan: EpisodePlan, cfg: SimRecordConfig, se
     tail_steps = round(cfg.tail_s / cfg.timestep_s)
     max_steps = settle_steps + round(plan.push.duration_s * 1.5 / cfg.timestep_s) + tail_steps
     done_at: int | None = None
-    servo = _Servo(plan, cfg) if plan.servo_kp > 0 else None
+    servo = _Servo(plan, cfg, limits.yaw_rate_rad_s) if plan.servo_kp > 0 else None
     if servo is not None:
         meta["controller"] = "pd-servo+yaw-perturbation"
     with EpisodeWriter(folder, meta) as writer:
@@ -289,8 +289,7 @@ def record_sim_episode(folder: Path, plan: EpisodePlan, cfg: SimRecordConfig, se
                     rate = plan.yaw_rate(motion.push_t_s, plan.push.duration_s)
                     if servo is not None:
                         s_now = float(truth.s) if truth.in_contact and truth.s is not None else None
-                        rate += servo.rate(sim_ns / 1e9, s_now, quat)
-                        rate = max(-limits.yaw_rate_rad_s, min(limits.yaw_rate_rad_s, rate))
+                        rate += servo.rate(sim_ns / 1e9, s_now, quat)  # the watchdog clamps the sum
                     pivot = float(min(max(truth.s, 0.0), 1.0)) if truth.s is not None else 0.5
                     watchdog.submit(YawCommand(robot_id=cfg.robot_id, seq=cmd_seq, stamp_wall_ns=stamp,
                                                yaw_rate_rad_s=rate, pivot=pivot,
