@@ -210,6 +210,22 @@ def test_loop_dfpc_acts_before_pd_and_plans_the_push() -> None:
     assert len(dfpc[-1].s_hat) == 10 and len(dfpc[-1].error) == 10
 
 
+def test_a_start_up_gap_does_not_stretch_the_command_validity() -> None:
+    """The first inference is slow and skips frames: one 150 ms gap in the capture stamps
+    must not become the frame period (it would make every command valid for 300 ms, the
+    10 Hz bound). The nominal 60 Hz holds until five spacings are known; then the median
+    of the measured ones (here 30 Hz) takes over."""
+    loop = ControlLoop(ControllerConfig(kind="pd"), ContactConfig(reference_frames=3),
+                       locator=CentroidLocator())
+    stamps = [0, 150_000_000] + [150_000_000 + k * 33_333_333 for k in range(1, 7)]
+    valid = []
+    for k, t in enumerate(stamps):
+        frame = FrameInput(seq=k, capture_ns=t, image=stem_image(None), pose6=None)
+        valid.append(loop.step(frame, now_ns=t + 1_000_000).valid_for_ms)
+    assert valid[:5] == [pytest.approx(50.0, rel=1e-3)] * 5  # 3 frames at the nominal 60 Hz
+    assert valid[-1] == pytest.approx(100.0, rel=1e-3)  # 3 frames at the measured 30 Hz
+
+
 def test_loop_never_acts_on_a_stale_frame() -> None:
     results, _ = run_loop("pd", [None] * 5 + [0.6] * 3 + [0.8] * 5, max_age_ms=1.0)
     assert all(r.lapsed and r.valid_for_ms == 0.0 and r.yaw_rate_rad_s == 0.0 for r in results)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -159,6 +160,78 @@ def test_oracle_predicts_what_the_world_then_does() -> None:
     assert np.all(np.isfinite(future))
     assert np.max(np.abs(future - np.asarray(actual, float))) < 5e-3, (future, actual)
     assert abs(future[-1] - s_now) > 1e-3  # the stem does move along the finger over the horizon
+
+
+def test_oracle_rolls_out_a_held_yaw_rate_as_the_world_then_does() -> None:
+    """With a residual yaw rate commanded over the horizon, the oracle's future s is the s the
+    world has when the bridge's own watchdog is sent that command; and it differs from the
+    uncorrected roll-out, so the rate does reach the twin's motion generator."""
+    from protocol.messages import PushSpec, YawCommand
+    from workstation.bridge.limits import Limits
+    from workstation.bridge.motion import MotionGenerator
+    from workstation.bridge.watchdog import CommandWatchdog
+    from workstation.experiment.oracle import OracleForwardModel
+    from workstation.experiment.runner import EPOCH_WALL_NS
+    from workstation.sim.scene import SceneConfig
+    from workstation.sim.world import SimWorld
+
+    world = SimWorld(SceneConfig(scene="single", zone=2, seed=9), timestep_s=0.001)
+    limits = Limits()
+    watchdog = CommandWatchdog("panda0", limits.yaw_rate_rad_s, limits.absurd_yaw_rate_rad_s)
+    motion = MotionGenerator(limits, watchdog, 0.001)
+    motion.start_push(PushSpec("linear", 0.05, 1.5, 1), 1)
+    oracle = OracleForwardModel(world, motion, horizon=10, frame_rate_hz=60.0, locator=None)
+
+    def now() -> int:
+        return EPOCH_WALL_NS + world.steps * 1_000_000
+
+    def step() -> None:
+        _, q = world.finger_pose()
+        out = motion.step(q, now())
+        world.step(out.linear_m_s, out.angular_rad_s)
+
+    while not (world.truth().in_contact and world.steps > 700) and world.steps < 2000:
+        step()
+    assert world.truth().in_contact
+    start = world.steps
+    _, held = oracle.future_s(now(), yaw_rate_rad_s=0.8)
+    _, uncorrected = oracle.future_s(now())
+    assert world.steps == start
+    watchdog.submit(YawCommand(robot_id="panda0", seq=1, stamp_wall_ns=now(), yaw_rate_rad_s=0.8,
+                               pivot=watchdog.pivot, valid_for_ms=1e9, frame_seq=0,
+                               frame_capture_wall_ns=0), now())
+    actual = []
+    for k in range(1, 11):
+        while world.steps < start + round(k * 1000 / 60):
+            step()
+        actual.append(world.truth().s)
+    held_error = np.max(np.abs(held - np.asarray(actual, float)))
+    # The uncorrected roll-out is further off: the held rate is what the world then did.
+    assert held_error < 1e-3 and held_error < 0.5 * np.max(np.abs(uncorrected - np.asarray(actual, float)))
+
+
+def test_a_frame_hook_that_rolls_the_world_forward_leaves_the_trial_as_it_was() -> None:
+    """benchmarks/action_effect.py probes every control step with oracle roll-outs: the hook
+    is called once a frame of the push, and the trial's stem locations are those of the same
+    trial run without it."""
+    from workstation.experiment.oracle import OracleForwardModel
+    from workstation.experiment.runner import run_trial
+
+    cfg = ExperimentConfig(linear_duration_s=1.0, settle_s=0.1)
+    spec = plan_trials(3, ["open-loop"], ["linear"], ["single"], [2], 1)[0]
+    calls = []
+
+    def hook(world: Any, motion: Any, now_ns: int) -> None:
+        oracle = OracleForwardModel(world, motion, 4, cfg.frame_rate_hz, None)
+        calls.append(oracle.future_s(now_ns, 0.7)[1])
+
+    plain = run_trial(spec, cfg, None)
+    probed = run_trial(spec, cfg, None, frame_hook=hook)
+    assert len(calls) == len(probed.t_s) > 30
+    assert probed.t_s == plain.t_s
+    a = np.array([np.nan if v is None else v for v in plain.s_true])
+    b = np.array([np.nan if v is None else v for v in probed.s_true])
+    assert np.array_equal(np.isnan(a), np.isnan(b)) and np.nanmax(np.abs(a - b)) < 1e-6
 
 
 def _result(controller: str, zone: int, max_disp: float, slips: int) -> TrialResult:

@@ -71,3 +71,12 @@ def test_gain_sweep_refuses_bad_grids_before_loading_a_model(tmp_path: Path, cap
         with pytest.raises(SystemExit) as exc:
             sweep.main(argv)
         assert exc.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_action_effect_refuses_bad_numbers(capsys: Capture) -> None:
+    script = _script("action_effect")
+    for argv, what in ((["--rate", "1.5"], "--rate"), (["--zones", "1,4"], "--zones"),
+                       (["--horizon", "0"], "--horizon"), (["--every", "0"], "--every")):
+        with pytest.raises(SystemExit) as exc:
+            script.main(argv)
+        assert exc.value.code == 2 and what in capsys.readouterr().err

@@ -33,6 +33,7 @@ F64 = npt.NDArray[np.float64]
 DEFAULT_FRAME_PERIOD_S = 1.0 / 60.0
 MIN_FRAME_PERIOD_S = 1.0 / 240.0  # bursts of late frames must not shrink a command's validity to nothing
 MAX_FRAME_PERIOD_S = 0.1
+MIN_PERIOD_SAMPLES = 5  # capture spacings seen before the measured frame period replaces the default
 
 
 class Locator(Protocol):
@@ -162,8 +163,14 @@ class ControlLoop:
 
     @property
     def frame_period_s(self) -> float:
-        """Median spacing of recent capture stamps, kept within 240 Hz .. 10 Hz."""
-        if not self._periods:
+        """Median spacing of recent capture stamps, kept within 240 Hz .. 10 Hz.
+
+        The nominal 60 Hz until :data:`MIN_PERIOD_SAMPLES` spacings are known: at start-up the
+        first inference is slow and the frames it skips leave one long gap in the history, which
+        as the median of one or two spacings would stretch every command's validity (3 frame
+        periods) to the 10 Hz bound's 300 ms.
+        """
+        if len(self._periods) < MIN_PERIOD_SAMPLES:
             return DEFAULT_FRAME_PERIOD_S
         return min(max(float(np.median(self._periods)), MIN_FRAME_PERIOD_S), MAX_FRAME_PERIOD_S)
 

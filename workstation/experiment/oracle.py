@@ -7,7 +7,10 @@ learned d-FPC's is model error, the gap between them and PD is controller design
 
 What "planned" means here is what the TFM is conditioned on: the reference push
 with no further correction (the residual yaw in force ramps out within the
-bridge's limits, as it would if no new command came). The roll-out snapshots the
+bridge's limits, as it would if no new command came). ``future_s`` also rolls out
+a residual yaw rate held over the horizon (``yaw_rate_rad_s``), which is how
+``benchmarks/action_effect.py`` measures what the controller's own action does to
+s within the horizon. The roll-out snapshots the
 world (``SimWorld.get_state``), steps a copy of the motion generator's state
 forward one frame period at a time, reads the ground truth at each future frame
 instant, and restores the snapshot, so the trial itself is untouched.
@@ -32,16 +35,19 @@ from workstation.sim.world import SimWorld
 F64 = npt.NDArray[np.float64]
 
 
-def clone_motion(motion: MotionGenerator, robot_id: str, now_ns: int) -> MotionGenerator:
-    """A copy of the generator's dynamic state whose only command is "no correction from now".
+def clone_motion(motion: MotionGenerator, robot_id: str, now_ns: int,
+                 yaw_rate_rad_s: float = 0.0) -> MotionGenerator:
+    """A copy of the generator's dynamic state whose only command is ``yaw_rate_rad_s`` from now
+    (0: "no correction from now").
 
     The generator holds a thread lock (via its watchdog), so it cannot be deep-copied;
     its state is a handful of arrays and scalars, copied here field by field.
     """
     limits = motion.limits
     watchdog = CommandWatchdog(robot_id, limits.yaw_rate_rad_s, limits.absurd_yaw_rate_rad_s)
-    # Zero yaw about the pivot in force: the residual ramps out turning about the same point.
-    watchdog.submit(YawCommand(robot_id=robot_id, seq=0, stamp_wall_ns=now_ns, yaw_rate_rad_s=0.0,
+    # One command about the pivot in force (0: the residual ramps out turning about the same
+    # point); the twin's own yaw tracker takes it there within the bridge's limits.
+    watchdog.submit(YawCommand(robot_id=robot_id, seq=0, stamp_wall_ns=now_ns, yaw_rate_rad_s=yaw_rate_rad_s,
                                pivot=float(min(1.0, max(0.0, motion.watchdog.pivot))),
                                valid_for_ms=1e9, frame_seq=0, frame_capture_wall_ns=0), now_ns)
     watchdog.target(now_ns)
@@ -74,11 +80,12 @@ class OracleForwardModel:
         self.calls = 0
         self.steps = 0
 
-    def future_s(self, now_ns: int) -> tuple[float | None, F64]:
-        """(true s now, true s at each of the next ``horizon`` frame instants, held when lost)."""
+    def future_s(self, now_ns: int, yaw_rate_rad_s: float = 0.0) -> tuple[float | None, F64]:
+        """(true s now, true s at each of the next ``horizon`` frame instants, held when lost),
+        with the residual yaw rate ``yaw_rate_rad_s`` commanded from now (0: no correction)."""
         world = self.world
         snapshot = world.get_state()
-        twin = clone_motion(self.motion, self.robot_id, now_ns)
+        twin = clone_motion(self.motion, self.robot_id, now_ns, yaw_rate_rad_s)
         dt_ns = round(world.timestep_s * 1e9)
         s_now = world.truth().s if world.truth().in_contact else None
         last = s_now

@@ -104,12 +104,17 @@ class StepLog:
 
 
 TrialObserver = Callable[[TrialSpec, StepLog], None]
+#: Called after every control step of the push with the live world, the motion generator and
+#: the sim clock (ns); for diagnostics that roll the world forward and restore it
+#: (benchmarks/action_effect.py). Whatever it does to the world it must undo.
+FrameHook = Callable[[Any, MotionGenerator, int], None]
 
 
 def run_trial(spec: TrialSpec, cfg: ExperimentConfig, models: Models | None,
               controller_config: ControllerConfig | None = None,
               contact_config: ContactConfig | None = None,
-              observer: TrialObserver | None = None) -> TrialResult:
+              observer: TrialObserver | None = None,
+              frame_hook: FrameHook | None = None) -> TrialResult:
     """Run one push to the end in the lockstep sim and score it."""
     from finger_edge.config import AgentConfig
     from finger_edge.pipeline import FrameEncoder
@@ -204,6 +209,8 @@ def run_trial(spec: TrialSpec, cfg: ExperimentConfig, models: Models | None,
                     observer(spec, StepLog(t, s, result.s_t, result.s_ref, result.s_hat,
                                            float(result.yaw_rate_rad_s), float(truth.normal_force_n),
                                            result.events))
+                if frame_hook is not None:
+                    frame_hook(world, motion, now_ns)
             seq += 1
             frame_index += 1
         world.step(out.linear_m_s, out.angular_rad_s)
