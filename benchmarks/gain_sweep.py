@@ -62,6 +62,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="d-FPC: how kp and kd spread over the horizon steps, each summing to h x the "
                         "value given (uniform: the same at every step; ramp: in proportion to i; "
                         "late: only the second half of the horizon)")
+    p.add_argument("--derivative", choices=("time", "horizon"), default=None,
+                   help="d-FPC's de/dt (tuned.toml's dfpc_derivative unless given; docs/controller.md)")
     p.add_argument("--kp", required=True, help="comma-separated kp values")
     p.add_argument("--kd", required=True, help="comma-separated kd values")
     p.add_argument("--model", type=Path, default=None, help="model folder (default: the shipped one)")
@@ -94,6 +96,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     models = load_models(args.model)
     ctrl, contact = control_configs(None)
+    if args.derivative is not None:
+        ctrl = replace(ctrl, dfpc_derivative=args.derivative)
     cfg = ExperimentConfig()
     specs = plan_trials(args.seed, [args.controller], ["linear"], ["single"], zones, args.repeats)
     def cells(controller: str, c: Any) -> dict[str, dict[str, Any]]:
@@ -125,7 +129,8 @@ def main(argv: list[str] | None = None) -> int:
     best = min(rows, key=lambda r: r["score"])
     print(f"lowest score: kp {best['kp']:g} kd {best['kd']:g} ({best['score']:.3f})")
     if args.json:
-        out = {"controller": args.controller, "profile": args.profile, "seed": args.seed,
+        out = {"controller": args.controller, "profile": args.profile,
+               "derivative": ctrl.dfpc_derivative, "seed": args.seed,
                "repeats": args.repeats,
                "model": str(args.model or "default"), "open_loop": open_loop, "rows": rows,
                "best": {"kp": best["kp"], "kd": best["kd"], "score": best["score"]}}

@@ -50,6 +50,21 @@ def test_dfpc_law_eq_4_1_4_2() -> None:
     assert c.error == pytest.approx((0.06, 0.08, 0.11))  # against s_ref
 
 
+def test_dfpc_horizon_derivative_is_the_predicted_rate() -> None:
+    """dfpc_derivative = "horizon": de_i/dt is (s_hat_{i+1} - s_hat_i) / period, the first
+    step taking the second's; it needs no previous step and ignores how the prediction moved."""
+    cfg = ControllerConfig(kind="dfpc", dfpc_kp=(0.0,), dfpc_kd=(1.0, 2.0, 3.0), dfpc_derivative="horizon",
+                           dfpc_reference="first-contact", **WIDE)
+    ctl = DFPC(cfg)
+    s_hat = np.array([0.51, 0.53, 0.56])
+    a = ctl.step(ControlInput(0.0, True, 0.5, 0.45, s_hat, sign=1.0, period_s=0.1))
+    assert a.raw_rad_s == pytest.approx(-(1.0 * 0.2 + 2.0 * 0.2 + 3.0 * 0.3))
+    b = ctl.step(ControlInput(0.1, True, 0.5, 0.45, s_hat + 0.05, sign=1.0, period_s=0.1))
+    assert b.raw_rad_s == pytest.approx(a.raw_rad_s)  # a shifted prediction has the same rate
+    with pytest.raises(ValueError, match="dfpc_derivative"):
+        ControllerConfig(dfpc_derivative="space")
+
+
 def test_dfpc_acts_before_pd_on_a_predicted_drift() -> None:
     n, start, h, dt = 40, 20, 10, 1 / 60
     s = script(n, start, 0.004)

@@ -10,6 +10,7 @@ from protocol.settings import load_section
 
 CONTROLLERS = ("open-loop", "pd", "dfpc")
 REFERENCES = ("current", "first-contact")
+DERIVATIVES = ("time", "horizon")
 
 
 def _gains(values: tuple[float, ...], name: str) -> None:
@@ -26,6 +27,9 @@ class ControllerConfig:
     dfpc_kp: tuple[float, ...] = (0.5,)  # rad/s per unit of s, per horizon step
     dfpc_kd: tuple[float, ...] = (0.005,)  # rad per unit of s, per horizon step
     dfpc_reference: str = "current"  # current: e_i = s_hat_i - s_t (eq. 4.1); first-contact: - s_ref
+    # de_i/dt in eq. 4.2: "time" (e_i now minus e_i a step ago, as PD) or "horizon" (the predicted
+    # rate along the horizon, (s_hat_{i+1} - s_hat_i) / frame period; docs/experiments.md)
+    dfpc_derivative: str = "time"
     # PD tactile servo on e = s_t - s_ref
     pd_kp: float = 5.0  # rad/s per unit of s
     pd_kd: float = 0.05  # rad per unit of s
@@ -44,6 +48,8 @@ class ControllerConfig:
             raise ValueError(f"kind must be one of {CONTROLLERS}, got {self.kind!r}")
         if self.dfpc_reference not in REFERENCES:
             raise ValueError(f"dfpc_reference must be one of {REFERENCES}, got {self.dfpc_reference!r}")
+        if self.dfpc_derivative not in DERIVATIVES:
+            raise ValueError(f"dfpc_derivative must be one of {DERIVATIVES}, got {self.dfpc_derivative!r}")
         _gains(self.dfpc_kp, "dfpc_kp")
         _gains(self.dfpc_kd, "dfpc_kd")
         for name in ("pd_kp", "pd_kd"):

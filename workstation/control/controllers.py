@@ -46,6 +46,7 @@ class ControlInput:
     s_ref: float | None  # location at first contact
     s_hat: F64 | None  # (h,) predicted locations over the horizon; None if unavailable
     sign: float = 1.0  # g = sign(ds/dtheta), see the module docstring
+    period_s: float = 1.0 / 60.0  # spacing of the horizon's steps (the frame period)
 
 
 @dataclass(frozen=True)
@@ -107,6 +108,15 @@ class Controller:
     def gains(self, n: int) -> tuple[F64, F64]:
         return np.zeros(n), np.zeros(n)
 
+    def derivative(self, e: F64, inp: ControlInput) -> F64:
+        """de/dt by the finite difference against the previous step's error (zero at first)."""
+        if self._prev_error is not None and self._prev_t_s is not None \
+                and self._prev_error.shape == e.shape:
+            dt = inp.t_s - self._prev_t_s
+            if 0.0 < dt <= self.config.max_derivative_dt_s:
+                return np.asarray((e - self._prev_error) / dt, float)
+        return np.zeros_like(e)
+
     def step(self, inp: ControlInput) -> ControlOutput:
         e = self.error(inp) if inp.in_contact else None
         if e is None:
@@ -115,12 +125,7 @@ class Controller:
             self._prev_error, self._prev_t_s = None, None
             self._limiter.reset(inp.t_s)
             return ControlOutput(0.0, 0.0, (), False)
-        de = np.zeros_like(e)
-        if self._prev_error is not None and self._prev_t_s is not None \
-                and self._prev_error.shape == e.shape:
-            dt = inp.t_s - self._prev_t_s
-            if 0.0 < dt <= self.config.max_derivative_dt_s:
-                de = (e - self._prev_error) / dt
+        de = self.derivative(e, inp)
         self._prev_error, self._prev_t_s = e, inp.t_s
         kp, kd = self.gains(len(e))
         a_res = -float(np.sum(kp * e + kd * de))
@@ -166,6 +171,15 @@ class DFPC(Controller):
     def gains(self, n: int) -> tuple[F64, F64]:
         kp, kd = self.config.gains(n)
         return np.asarray(kp, float), np.asarray(kd, float)
+
+    def derivative(self, e: F64, inp: ControlInput) -> F64:
+        """``time``: as PD, e_i now against e_i a step ago. ``horizon``: the predicted rate along
+        the horizon, (s_hat_{i+1} - s_hat_i) / period (the first step takes the second's), which
+        comes from one prediction and not from two readings of the CLM."""
+        if self.config.dfpc_derivative == "time" or len(e) < 2:
+            return super().derivative(e, inp)
+        rate = np.diff(e) / inp.period_s
+        return np.concatenate([rate[:1], rate])
 
 
 def make_controller(config: ControllerConfig) -> Controller:

@@ -237,7 +237,8 @@ class ControlLoop:
                 s_hat = np.clip(s_hat, 0.0, 1.0)
 
         sign = self._sign(frame)
-        out = self.controller.step(ControlInput(t_s, update.in_contact, s_t, self.s_ref, s_hat, sign))
+        out = self.controller.step(ControlInput(t_s, update.in_contact, s_t, self.s_ref, s_hat, sign,
+                                                self.frame_period_s))
         lapsed = age_ms > self.controller_config.max_frame_age_ms
         action = out.action_rad_s
         valid_ms = self.controller_config.valid_frames * self.frame_period_s * 1e3
