@@ -80,3 +80,4 @@ def test_action_effect_refuses_bad_numbers(capsys: Capture) -> None:
         with pytest.raises(SystemExit) as exc:
             script.main(argv)
         assert exc.value.code == 2 and what in capsys.readouterr().err
+

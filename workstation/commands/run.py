@@ -98,7 +98,7 @@ def _request_push(session: Any, robot_id: str, spec: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     from protocol.settings import ConfigError, load_section
     from protocol.transport import open_session, settings_from_args
-    from workstation.control.config import load_control_config
+    from workstation.control.config import load_control_config, resolve_prediction
     from workstation.control.loop import ControlLoop, LoopConfig, ModelSHat
     from workstation.live.models import DEFAULT_MODEL_DIR, ModelMissing, load_models
     from workstation.live.runner import LiveController
@@ -143,7 +143,16 @@ def run(args: argparse.Namespace) -> int:
         print(f"tfm-workstation run: cannot load models from {model_dir}: {exc}", file=sys.stderr)
         return 2
 
-    s_hat = ModelSHat(predictor, bundle.scaler) if predictor is not None and kind == "dfpc" else None
+    s_hat = None
+    if predictor is not None and kind == "dfpc":
+        try:
+            controller_cfg = resolve_prediction(controller_cfg, bundle.drift is not None)
+        except ValueError as exc:
+            raise ConfigError(f"{model_dir}: {exc}") from None
+        s_hat = ModelSHat(predictor, bundle.scaler,
+                          bundle.drift if controller_cfg.dfpc_s_hat == "drift" else None)
+        log.info("d-FPC: s_hat from %s, %s derivative", controller_cfg.dfpc_s_hat,
+                 controller_cfg.dfpc_derivative)
     try:
         loop = ControlLoop(controller_cfg, contact_cfg, locator=predictor, s_hat_predictor=s_hat,
                            loop_config=loop_cfg)

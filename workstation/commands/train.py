@@ -1,4 +1,4 @@
-"""``tfm-workstation train tfm|clm``: train a model from recorded episodes into a model folder.
+"""``tfm-workstation train tfm|clm|drift``: train a model from recorded episodes into a model folder.
 
     # the TFM on sim pushes (thesis recipe: L1, Adam 1e-4, clipping, best by validation)
     tfm-workstation train tfm --data data/sim-train --out runs/m1 --epochs 10 --stride 4 --bf16
@@ -6,6 +6,8 @@
     tfm-workstation train clm --data data/sim-calib --out runs/m1 --epochs 30
     # carry on where a stopped run left off (weights, optimiser, history)
     tfm-workstation train tfm --data data/sim-train --out runs/m1 --epochs 20 --resume
+    # the drift head d-FPC reads its predicted stem motion from, into a folder with a TFM and CLM
+    tfm-workstation train drift --data data/sim-mix --val data/sim-eval-closed --out runs/m1 --steps 3000
 
 Uses a GPU when torch sees one (``--device auto``), else the CPU; ``--bf16``
 turns on bf16 autocast (about 3x faster on a CPU with AMX). Writes ``tfm.pt`` /
@@ -25,9 +27,11 @@ log = logging.getLogger(__name__)
 
 
 def add_parser(subparsers: Any) -> None:
-    p = subparsers.add_parser("train", help="train the TFM or the CLM", description=__doc__,
+    p = subparsers.add_parser("train", help="train the TFM, the CLM or the drift head", description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("model", choices=("tfm", "clm"))
+    p.add_argument("model", choices=("tfm", "clm", "drift"))
+    p.add_argument("--val", type=Path, help="drift: the episodes it is scored on (not --data)")
+    p.add_argument("--steps", type=int, default=3000, help="drift: Adam steps (default 3000)")
     p.add_argument("--data", type=Path, required=True, help="dataset folder of episodes")
     p.add_argument("--out", type=Path, required=True, help="model folder to write (created if needed)")
     p.add_argument("--epochs", type=int, default=10, help="total epochs (default 10)")
@@ -68,6 +72,8 @@ def run(args: argparse.Namespace) -> int:
     from workstation.data.episode import EpisodeError
     from workstation.learning.train import TrainConfig, train
 
+    if args.model == "drift":
+        return _run_drift(args)
     try:
         cfg = TrainConfig(model=args.model, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
                           clip_norm=args.clip_norm, seed=args.seed, val_fraction=args.val_fraction,
@@ -89,4 +95,26 @@ def run(args: argparse.Namespace) -> int:
     print(json.dumps({"model": args.model, "out": str(args.out), "epochs": record["epochs"],
                       "best_epoch": record["best_epoch"], "best_val_loss": record["best_val_loss"],
                       "seconds_per_epoch": record["seconds_per_epoch"], "final": final}))
+    return 0
+
+
+def _run_drift(args: argparse.Namespace) -> int:
+    from protocol.settings import ConfigError
+    from workstation.data.episode import EpisodeError
+    from workstation.learning.drift import DriftTrainConfig, train_drift
+    from workstation.models.folder import ModelFolderError
+
+    if args.val is None:
+        raise ConfigError("train drift: --val FOLDER is required (episodes to score the head on)")
+    # --batch-size and --lr left at the TFM's defaults (8, 1e-4) mean the drift head's own (64, 1e-3)
+    batch = args.batch_size if args.batch_size != 8 else 64
+    lr = args.lr if args.lr != 1e-4 else 1e-3
+    try:
+        cfg = DriftTrainConfig(steps=args.steps, batch_size=batch, lr=lr,
+                               seed=args.seed, threads=args.threads, fp16_weights=not args.fp32_weights)
+        record = train_drift(args.data, args.val, args.out, cfg,
+                             log=(lambda m: None) if args.no_progress else print)
+    except (EpisodeError, ModelFolderError, ValueError) as exc:
+        raise ConfigError(f"train drift: {exc}") from None
+    print(json.dumps({"model": "drift", "out": str(args.out), **record}))
     return 0

@@ -10,7 +10,8 @@ from protocol.settings import load_section
 
 CONTROLLERS = ("open-loop", "pd", "dfpc")
 REFERENCES = ("current", "first-contact")
-DERIVATIVES = ("time", "horizon")
+DERIVATIVES = ("auto", "time", "horizon")
+S_HAT_SOURCES = ("auto", "drift", "tfm")
 
 
 def _gains(values: tuple[float, ...], name: str) -> None:
@@ -27,9 +28,14 @@ class ControllerConfig:
     dfpc_kp: tuple[float, ...] = (0.5,)  # rad/s per unit of s, per horizon step
     dfpc_kd: tuple[float, ...] = (0.005,)  # rad per unit of s, per horizon step
     dfpc_reference: str = "current"  # current: e_i = s_hat_i - s_t (eq. 4.1); first-contact: - s_ref
-    # de_i/dt in eq. 4.2: "time" (e_i now minus e_i a step ago, as PD) or "horizon" (the predicted
-    # rate along the horizon, (s_hat_{i+1} - s_hat_i) / frame period; docs/experiments.md)
-    dfpc_derivative: str = "time"
+    # Where d-FPC's s_hat comes from: "tfm" (the TFM's frames read by the CLM, thesis fig. 4.1),
+    # "drift" (s_t + the model folder's drift head, workstation/models/drift.py), "auto" (drift
+    # when the folder has a drift head, else tfm).
+    dfpc_s_hat: str = "auto"
+    # de_i/dt in eq. 4.2: "time" (e_i now minus e_i a step ago, as PD), "horizon" (the predicted
+    # rate along the horizon, (s_hat_{i+1} - s_hat_i) / frame period; docs/experiments.md), "auto"
+    # (horizon with the drift head's s_hat, time with the TFM's: its predicted rate is no use).
+    dfpc_derivative: str = "auto"
     # PD tactile servo on e = s_t - s_ref
     pd_kp: float = 5.0  # rad/s per unit of s
     pd_kd: float = 0.05  # rad per unit of s
@@ -48,6 +54,8 @@ class ControllerConfig:
             raise ValueError(f"kind must be one of {CONTROLLERS}, got {self.kind!r}")
         if self.dfpc_reference not in REFERENCES:
             raise ValueError(f"dfpc_reference must be one of {REFERENCES}, got {self.dfpc_reference!r}")
+        if self.dfpc_s_hat not in S_HAT_SOURCES:
+            raise ValueError(f"dfpc_s_hat must be one of {S_HAT_SOURCES}, got {self.dfpc_s_hat!r}")
         if self.dfpc_derivative not in DERIVATIVES:
             raise ValueError(f"dfpc_derivative must be one of {DERIVATIVES}, got {self.dfpc_derivative!r}")
         _gains(self.dfpc_kp, "dfpc_kp")
@@ -98,6 +106,23 @@ class ContactConfig:
             raise ValueError(f"need 0 <= off_score < on_score, got {self.off_score}, {self.on_score}")
         if self.slip_rate_per_s <= 0:
             raise ValueError(f"slip_rate_per_s must be > 0, got {self.slip_rate_per_s}")
+
+
+def resolve_prediction(config: ControllerConfig, has_drift: bool) -> ControllerConfig:
+    """``dfpc_s_hat`` and ``dfpc_derivative`` made concrete for a model folder with (or without)
+    a drift head; asking for the drift head of a folder that has none is an error."""
+    from dataclasses import replace
+
+    source = config.dfpc_s_hat
+    if source == "auto":
+        source = "drift" if has_drift else "tfm"
+    if source == "drift" and not has_drift:
+        raise ValueError("dfpc_s_hat = \"drift\" but the model folder has no drift head "
+                         "(train one: tfm-workstation train drift)")
+    derivative = config.dfpc_derivative
+    if derivative == "auto":
+        derivative = "horizon" if source == "drift" else "time"
+    return replace(config, dfpc_s_hat=source, dfpc_derivative=derivative)
 
 
 def load_control_config(path: str | Path | None, kind: str | None = None

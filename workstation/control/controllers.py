@@ -176,7 +176,7 @@ class DFPC(Controller):
         """``time``: as PD, e_i now against e_i a step ago. ``horizon``: the predicted rate along
         the horizon, (s_hat_{i+1} - s_hat_i) / period (the first step takes the second's), which
         comes from one prediction and not from two readings of the CLM."""
-        if self.config.dfpc_derivative == "time" or len(e) < 2:
+        if self.config.dfpc_derivative != "horizon" or len(e) < 2:  # "auto" unresolved: as "time"
             return super().derivative(e, inp)
         rate = np.diff(e) / inp.period_s
         return np.concatenate([rate[:1], rate])

@@ -15,7 +15,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -76,13 +76,23 @@ SHatPredictor = Callable[[PredictionRequest], "SHatPrediction | npt.NDArray[np.f
 
 
 class ModelSHat:
-    """TFM rollout then CLM on each predicted frame (thesis fig. 4.1)."""
+    """TFM rollout then CLM on each predicted frame (thesis fig. 4.1); with a drift head,
+    s_hat_k = s_t (the CLM on the current frame) + the head's drift_k, and no TFM rollout."""
 
-    def __init__(self, predictor: FramePredictor, scaler: PoseScalerLike) -> None:
+    def __init__(self, predictor: FramePredictor, scaler: PoseScalerLike, drift: Any = None) -> None:
         self.predictor = predictor
         self.scaler = scaler
+        self.drift = drift  # workstation.models.drift.DriftHead or None
 
     def __call__(self, request: PredictionRequest) -> SHatPrediction:
+        if self.drift is not None:
+            import torch
+
+            context = torch.from_numpy(np.ascontiguousarray(request.frames, np.float32))[None]
+            ref = torch.from_numpy(np.ascontiguousarray(request.reference, np.float32))[None]
+            drift = self.drift.drift(context, ref)[0].numpy().astype(np.float64)
+            s_t = float(np.asarray(self.predictor.locate(request.frames[-1:], request.reference), float)[0])
+            return SHatPrediction(s_t + drift)
         scaled = np.asarray(self.scaler.transform(request.poses), np.float32)  # (c+h, 6)
         step = getattr(self.predictor, "step", None)
         if step is not None:

@@ -34,7 +34,7 @@ from protocol.messages import PushSpec, RobotState, TactileFrame, YawCommand
 from workstation.bridge.limits import Limits
 from workstation.bridge.motion import MotionGenerator, MotionOutput
 from workstation.bridge.watchdog import CommandWatchdog
-from workstation.control.config import ContactConfig, ControllerConfig
+from workstation.control.config import ContactConfig, ControllerConfig, resolve_prediction
 from workstation.control.loop import (
     ControlLoop,
     FrameInput,
@@ -74,6 +74,7 @@ class Models:
     context: int
     backend: str = ""
     precision: str = ""
+    s_hat_drift: SHatPredictor | None = None  # s_t + the drift head (d-FPC), when the folder has one
 
 
 def load_models(model_dir: Path | None, backend: str = "auto", threads: int | None = None) -> Models:
@@ -86,7 +87,9 @@ def load_models(model_dir: Path | None, backend: str = "auto", threads: int | No
     return Models(locator=predictor, s_hat=ModelSHat(predictor, bundle.scaler),
                   horizon=bundle.tfm_config.horizon, context=bundle.tfm_config.context,
                   backend=str(getattr(predictor, "backend", backend)),
-                  precision=str(getattr(predictor, "precision", "")))
+                  precision=str(getattr(predictor, "precision", "")),
+                  s_hat_drift=ModelSHat(predictor, bundle.scaler, bundle.drift)
+                  if bundle.drift is not None else None)
 
 
 @dataclass
@@ -126,6 +129,9 @@ def run_trial(spec: TrialSpec, cfg: ExperimentConfig, models: Models | None,
     from dataclasses import replace
 
     ctrl_cfg = replace(ctrl_cfg, kind=kind)
+    if kind == "dfpc":
+        # The oracle takes the derivative the learned d-FPC takes with this model folder.
+        ctrl_cfg = resolve_prediction(ctrl_cfg, models is not None and models.s_hat_drift is not None)
     world = SimWorld(SceneConfig(scene=spec.scene, zone=spec.zone, direction=spec.direction,
                                  seed=spec.scene_seed), timestep_s=cfg.timestep_s)
     limits = Limits()
@@ -141,9 +147,9 @@ def run_trial(spec: TrialSpec, cfg: ExperimentConfig, models: Models | None,
     if spec.controller == "dfpc":
         if models is None or models.s_hat is None:
             raise ValueError("d-FPC needs a model folder (TFM + CLM)")
-        s_hat = models.s_hat
-        if cfg.dfpc_anchor == "current" and locator is not None:
-            s_hat = AnchoredSHat(models.s_hat, locator)
+        s_hat = models.s_hat_drift if ctrl_cfg.dfpc_s_hat == "drift" else models.s_hat
+        if cfg.dfpc_anchor == "current" and locator is not None and s_hat is not None:
+            s_hat = AnchoredSHat(s_hat, locator)
     elif spec.controller == "dfpc-oracle":
         s_hat = OracleForwardModel(world, motion, cfg.oracle_horizon or horizon, cfg.frame_rate_hz,
                                    locator, cfg.robot_id)

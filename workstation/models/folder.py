@@ -5,6 +5,8 @@
       tfm.pt        {"kind": "tfm", "format", "config": TFMConfig dict, "dtype", "state_dict"}
       clm.pt        {"kind": "clm", "format", "config": CLMConfig dict, "dtype", "state_dict"}
       scalers.json  the PoseScaler the TFM was trained with
+      drift.pt      optional: {"kind": "drift", ...} the drift head d-FPC reads its predicted
+                    stem motion from (workstation/models/drift.py)
 
 Weights load with ``torch.load(..., weights_only=True)`` (tensors and plain containers
 only, never pickle'd code). The manifest's hashes catch a folder that mixes files of
@@ -28,6 +30,7 @@ import torch
 from torch import nn
 
 from workstation.models.clm import CLM, CLMConfig
+from workstation.models.drift import DriftConfig, DriftHead
 from workstation.models.scaling import PoseScaler, ScalerError
 from workstation.models.tfm import TFM, TFMConfig
 
@@ -36,6 +39,7 @@ MANIFEST = "model.json"
 TFM_FILE = "tfm.pt"
 CLM_FILE = "clm.pt"
 SCALER_FILE = "scalers.json"
+DRIFT_FILE = "drift.pt"
 DEFAULT_MODEL_DIR = Path(__file__).resolve().parent / "default"
 
 
@@ -53,6 +57,7 @@ class ModelBundle:
     path: Path | None = None  # the folder it came from; None when built in memory
     digest: str = ""  # sha256 over the folder's files (cache key for exported models); "" in memory
     meta: Mapping[str, Any] | None = None  # the manifest's free-form "meta" (how it was trained)
+    drift: DriftHead | None = None  # the drift head, when the folder has one (eval mode, fp32)
 
 
 def _sha256(path: Path) -> str:
@@ -69,7 +74,7 @@ def _atomic_write(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
-def _model_payload(kind: str, model: TFM | CLM, half: bool) -> dict[str, Any]:
+def _model_payload(kind: str, model: TFM | CLM | DriftHead, half: bool) -> dict[str, Any]:
     state: dict[str, torch.Tensor] = {}
     for key, tensor in model.state_dict().items():
         t = tensor.detach().to("cpu")
@@ -90,7 +95,7 @@ def _save_pt(path: Path, payload: dict[str, Any]) -> None:
 
 def save_model_folder(directory: str | Path, tfm: TFM | None = None, clm: CLM | None = None,
                       scaler: PoseScaler | None = None, *, half: bool = False,
-                      meta: Mapping[str, Any] | None = None) -> Path:
+                      meta: Mapping[str, Any] | None = None, drift: DriftHead | None = None) -> Path:
     """Write the given parts into ``directory`` (created if needed) and re-sign the manifest.
 
     Parts not given are kept if the folder has them, so the TFM and the CLM can be
@@ -107,6 +112,8 @@ def save_model_folder(directory: str | Path, tfm: TFM | None = None, clm: CLM | 
         _save_pt(d / TFM_FILE, _model_payload("tfm", tfm, half))
     if clm is not None:
         _save_pt(d / CLM_FILE, _model_payload("clm", clm, half))
+    if drift is not None:
+        _save_pt(d / DRIFT_FILE, _model_payload("drift", drift, half))
     if scaler is not None:
         _atomic_write(d / SCALER_FILE, scaler.to_json().encode())
     old_meta: Any = None
@@ -115,7 +122,7 @@ def save_model_folder(directory: str | Path, tfm: TFM | None = None, clm: CLM | 
             old_meta = json.loads((d / MANIFEST).read_text()).get("meta")
         except (json.JSONDecodeError, AttributeError):
             old_meta = None
-    files = {name: {"sha256": _sha256(d / name)} for name in (TFM_FILE, CLM_FILE, SCALER_FILE)
+    files = {name: {"sha256": _sha256(d / name)} for name in (TFM_FILE, CLM_FILE, SCALER_FILE, DRIFT_FILE)
              if (d / name).is_file()}
     manifest = {"format": FOLDER_FORMAT, "files": files,
                 "meta": dict(meta) if meta is not None else old_meta}
@@ -159,7 +166,7 @@ def _check_file(d: Path, manifest: dict[str, Any], name: str, what: str) -> Path
     return path
 
 
-def _load_module(path: Path, kind: str) -> TFM | CLM:
+def _load_module(path: Path, kind: str) -> TFM | CLM | DriftHead:
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many types for corrupt / unsafe files
@@ -174,7 +181,12 @@ def _load_module(path: Path, kind: str) -> TFM | CLM:
         raise ModelFolderError(f"{path}: needs a 'config' dict and a 'state_dict'")
     model: nn.Module
     try:
-        model = TFM(TFMConfig.from_dict(config_d)) if kind == "tfm" else CLM(CLMConfig.from_dict(config_d))
+        if kind == "tfm":
+            model = TFM(TFMConfig.from_dict(config_d))
+        elif kind == "clm":
+            model = CLM(CLMConfig.from_dict(config_d))
+        else:
+            model = DriftHead(DriftConfig.from_dict(config_d))
     except (TypeError, ValueError) as exc:
         raise ModelFolderError(f"{path}: bad {kind} config: {exc}") from None
     state32 = {k: (v.float() if isinstance(v, torch.Tensor) and v.is_floating_point() else v)
@@ -187,7 +199,7 @@ def _load_module(path: Path, kind: str) -> TFM | CLM:
         if tensor.is_floating_point() and not torch.isfinite(tensor).all():
             raise ModelFolderError(f"{path}: weight {key} has NaN or infinite values")
     model.eval()
-    assert isinstance(model, TFM | CLM)
+    assert isinstance(model, TFM | CLM | DriftHead)
     return model
 
 
@@ -216,6 +228,17 @@ def load_clm(directory: str | Path) -> CLM:
     return clm
 
 
+def load_drift(directory: str | Path) -> DriftHead | None:
+    """The folder's drift head, or None when it has none (it is optional)."""
+    d = Path(directory)
+    manifest = _read_manifest(d)
+    if DRIFT_FILE not in manifest["files"] and not (d / DRIFT_FILE).is_file():
+        return None
+    head = _load_module(_check_file(d, manifest, DRIFT_FILE, "the drift head"), "drift")
+    assert isinstance(head, DriftHead)
+    return head
+
+
 def load_model_folder(directory: str | Path) -> ModelBundle:
     """TFM + CLM + scaler from a folder written by :func:`save_model_folder`; raises ModelFolderError."""
     d = Path(directory)
@@ -228,8 +251,14 @@ def load_model_folder(directory: str | Path) -> ModelBundle:
     digest = hashlib.sha256("".join(manifest["files"][n]["sha256"]
                                     for n in (TFM_FILE, CLM_FILE, SCALER_FILE)).encode()).hexdigest()
     meta = manifest.get("meta")
+    drift = load_drift(d)
+    if drift is not None and (drift.config.context, drift.config.horizon) != (
+            tfm.config.context, tfm.config.horizon):
+        raise ModelFolderError(f"{d}: the drift head is for context {drift.config.context}, horizon "
+                               f"{drift.config.horizon}; the TFM has {tfm.config.context}, "
+                               f"{tfm.config.horizon}")
     return ModelBundle(tfm=tfm, clm=clm, scaler=scaler, tfm_config=tfm.config, clm_config=clm.config,
-                       path=d, digest=digest, meta=meta if isinstance(meta, dict) else None)
+                       path=d, digest=digest, meta=meta if isinstance(meta, dict) else None, drift=drift)
 
 
 def bundle_from_modules(tfm: TFM, clm: CLM, scaler: PoseScaler) -> ModelBundle:
