@@ -33,6 +33,9 @@ def test_bench_json_has_the_design_fields(tmp_path: Path, tmp_path_factory: pyte
     # No model folder given; unless a default ships, the output says the weights are random.
     if not (bench_default := Path(bench.__file__).parents[1] / "models/default/model.json").is_file():
         assert "random" in result["model"], bench_default
+    # The shipped default has a drift head: the step d-FPC runs with it is timed too.
+    if "default" in result["model"]:
+        assert 0 < result["drift_step_ms"]["p50"] <= result["drift_step_ms"]["p99"]
     # The frame-to-command path reached the d-FPC law with a prediction on the rendered contact.
     if "ControlLoop" in result["frame_to_command_path"]:
         assert result["frame_to_command_steps_with_prediction"] >= 1

@@ -9,6 +9,8 @@ context and horizon + CLM on the predicted frames and on the current frame, one 
 the TFM rollout alone, the CLM on h + 1 frames, the whole path from the JPEG
 TactileFrame bytes the edge sends to the encoded YawCommand (decode, preprocess,
 contact detection, CLM, TFM + CLM, d-FPC law, encode), and the eager PyTorch baseline.
+With a model folder that has a drift head, also d-FPC's step as the shipped d-FPC runs it
+(``drift_step_ms``: the CLM on the current frame + the drift head, eager PyTorch).
 Prints a table and, with ``--json FILE``, writes the fields fixed in DESIGN.md plus the
 precision, the CPU and the model it ran. Median (p50) and p99; p99 is set beside the
 scheduler's own floor (the overshoot of a bare 16.6 ms sleep, measured in the same run).
@@ -224,7 +226,19 @@ def run_bench(cfg: BenchConfig) -> dict[str, Any]:
         predictor.step(fr, po, reference)
         f2c(stream[free + i % (len(stream) - free)])
 
+    drift_step: Any = None
+    if bundle.drift is not None:
+        from workstation.control.loop import ModelSHat, PredictionRequest
+
+        drift_s_hat = ModelSHat(predictor, bundle.scaler, bundle.drift)
+
+        def drift_step(fr: npt.NDArray[np.float32], po: npt.NDArray[np.float32]) -> None:
+            # The drift path reads no poses (these are already scaled; the TFM path rescales).
+            drift_s_hat(PredictionRequest(fr, np.asarray(po, np.float64), reference, None, 1 / 60, 0))
+
+        drift_step(*window(0))  # warm-up
     step_ms: list[float] = []
+    drift_ms: list[float] = []
     tfm_ms: list[float] = []
     clm_ms: list[float] = []
     f2c_ms: list[float] = []
@@ -244,6 +258,9 @@ def run_bench(cfg: BenchConfig) -> dict[str, Any]:
         e = time.perf_counter()
         f2c(stream[free + (i + 5) % (len(stream) - free)])
         f = time.perf_counter()
+        if drift_step is not None:
+            drift_step(fr, po)
+            drift_ms.append((time.perf_counter() - f) * 1e3)
         step_ms.append((b - a) * 1e3)
         tfm_ms.append((d - b) * 1e3)
         clm_ms.append((e - d) * 1e3)
@@ -276,6 +293,7 @@ def run_bench(cfg: BenchConfig) -> dict[str, Any]:
         "clm_ms": summary(clm_ms),
         "frame_to_command_ms": summary(f2c_ms),
         "baseline_eager_step_ms": summary(eager_ms),
+        "drift_step_ms": summary(drift_ms) if drift_ms else None,
         # CPU time this process spent per control step (all its threads): on a machine that
         # other processes keep busy, wall time stretches but this does not (much), so with
         # --threads 1 it estimates the step's wall time on an idle machine.
@@ -322,8 +340,8 @@ def _print_table(r: dict[str, Any]) -> None:
     print(f"model: {r['model']}")
     print(f"backend {r['backend']} precision {r['precision']} threads {r['threads']} on {r['cpu']}")
     print(f"{'':24s} {'p50 ms':>9s} {'p90 ms':>9s} {'p99 ms':>9s} {'n':>5s}")
-    for key in ("control_step_ms", "tfm_ms", "clm_ms", "frame_to_command_ms", "baseline_eager_step_ms",
-                "control_step_cpu_ms", "timer_floor_ms"):
+    for key in ("control_step_ms", "tfm_ms", "clm_ms", "frame_to_command_ms", "drift_step_ms",
+                "baseline_eager_step_ms", "control_step_cpu_ms", "timer_floor_ms"):
         s = r.get(key)
         if s:
             print(f"{key:24s} {s['p50']:9.2f} {s['p90']:9.2f} {s['p99']:9.2f} {s['n']:5d}")
