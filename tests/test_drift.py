@@ -84,3 +84,18 @@ def test_resolve_prediction_follows_the_folder() -> None:
         resolve_prediction(ControllerConfig(dfpc_s_hat="drift"), False)
     with pytest.raises(ValueError, match="dfpc_s_hat"):
         ControllerConfig(dfpc_s_hat="oracle")
+
+
+def test_train_drift_command_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from workstation.cli import main
+
+    train = write_dataset(tmp_path / "train", episodes=2, frames=20, seed=3)
+    val = write_dataset(tmp_path / "val", episodes=1, frames=20, seed=4)
+    model = _folder(tmp_path / "model")
+    assert main(["train", "drift", "--data", str(train), "--out", str(model)]) == 2
+    assert "--val FOLDER is required" in capsys.readouterr().err
+    assert main(["train", "drift", "--data", str(train), "--val", str(val), "--out", str(model),
+                 "--steps", "5", "--threads", "1", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert '"model": "drift"' in out and '"batch_size": 64' in out  # the head's own default
+    assert load_model_folder(model).drift is not None

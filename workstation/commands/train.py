@@ -35,8 +35,9 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--data", type=Path, required=True, help="dataset folder of episodes")
     p.add_argument("--out", type=Path, required=True, help="model folder to write (created if needed)")
     p.add_argument("--epochs", type=int, default=10, help="total epochs (default 10)")
-    p.add_argument("--batch-size", type=int, default=8, help="default 8")
-    p.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (default 1e-4, thesis)")
+    p.add_argument("--batch-size", type=int, default=None, help="default 8 (drift: 64)")
+    p.add_argument("--lr", type=float, default=None,
+                   help="Adam learning rate (default 1e-4, thesis; drift: 1e-3)")
     p.add_argument("--clip-norm", type=float, default=1.0, help="gradient-norm clip (default 1)")
     p.add_argument("--seed", type=int, default=0, help="split / init / shuffle seed (default 0)")
     p.add_argument("--val-fraction", type=float, default=0.1, help="held-out share (default 0.1)")
@@ -75,7 +76,9 @@ def run(args: argparse.Namespace) -> int:
     if args.model == "drift":
         return _run_drift(args)
     try:
-        cfg = TrainConfig(model=args.model, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+        cfg = TrainConfig(model=args.model, epochs=args.epochs,
+                          batch_size=8 if args.batch_size is None else args.batch_size,
+                          lr=1e-4 if args.lr is None else args.lr,
                           clip_norm=args.clip_norm, seed=args.seed, val_fraction=args.val_fraction,
                           stride=args.stride, contact_only=args.contact_only,
                           max_train_windows=args.max_train_windows, max_val_windows=args.max_val_windows,
@@ -106,9 +109,8 @@ def _run_drift(args: argparse.Namespace) -> int:
 
     if args.val is None:
         raise ConfigError("train drift: --val FOLDER is required (episodes to score the head on)")
-    # --batch-size and --lr left at the TFM's defaults (8, 1e-4) mean the drift head's own (64, 1e-3)
-    batch = args.batch_size if args.batch_size != 8 else 64
-    lr = args.lr if args.lr != 1e-4 else 1e-3
+    batch = 64 if args.batch_size is None else args.batch_size
+    lr = 1e-3 if args.lr is None else args.lr
     try:
         cfg = DriftTrainConfig(steps=args.steps, batch_size=batch, lr=lr,
                                seed=args.seed, threads=args.threads, fp16_weights=not args.fp32_weights)
