@@ -71,6 +71,9 @@ def test_model_s_hat_with_a_drift_head_is_s_t_plus_the_drift() -> None:
     out = s_hat(req)
     assert out.frames is None
     assert np.allclose(out.s_hat, [0.41, 0.42, 0.43], atol=1e-6)
+    # The control loop passes the s_t it has already read: the CLM is not run a second time.
+    read = PredictionRequest(req.frames, req.poses, req.reference, None, 1 / 60, 0, s_t=0.3)
+    assert np.allclose(s_hat(read).s_hat, [0.31, 0.32, 0.33], atol=1e-6)
 
 
 def test_resolve_prediction_follows_the_folder() -> None:

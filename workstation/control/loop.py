@@ -64,6 +64,14 @@ class PredictionRequest:
     state: RobotState | None  # the robot state nearest the current frame
     frame_period_s: float
     capture_ns: int  # the current frame's capture instant (workstation clock)
+    s_t: float | None = None  # the loop's CLM reading of the current frame; None: not read
+
+
+def current_location(request: PredictionRequest, locator: Locator) -> float:
+    """s_t of the request's current frame: the loop's reading when it made one, else ``locator``'s."""
+    if request.s_t is not None:
+        return request.s_t
+    return float(np.asarray(locator.locate(request.frames[-1:], request.reference), float)[0])
 
 
 @dataclass(frozen=True)
@@ -91,8 +99,7 @@ class ModelSHat:
             context = torch.from_numpy(np.ascontiguousarray(request.frames, np.float32))[None]
             ref = torch.from_numpy(np.ascontiguousarray(request.reference, np.float32))[None]
             drift = self.drift.drift(context, ref)[0].numpy().astype(np.float64)
-            s_t = float(np.asarray(self.predictor.locate(request.frames[-1:], request.reference), float)[0])
-            return SHatPrediction(s_t + drift)
+            return SHatPrediction(current_location(request, self.predictor) + drift)
         scaled = np.asarray(self.scaler.transform(request.poses), np.float32)  # (c+h, 6)
         step = getattr(self.predictor, "step", None)
         if step is not None:
@@ -237,7 +244,7 @@ class ControlLoop:
         predictions: F32 | None = None
         if (self.controller.needs_prediction and update.in_contact and reference is not None
                 and self.s_hat_predictor is not None):
-            request = self._request(frame, reference)
+            request = self._request(frame, reference, s_t)
             if request is not None:
                 result = self.s_hat_predictor(request)
                 if isinstance(result, SHatPrediction):
@@ -280,7 +287,7 @@ class ControlLoop:
         direction = frame.state.push.direction if frame.state is not None and frame.state.push else 1
         return stem_shift_sign(q, direction)
 
-    def _request(self, frame: FrameInput, reference: F32) -> PredictionRequest | None:
+    def _request(self, frame: FrameInput, reference: F32, s_t: float | None) -> PredictionRequest | None:
         c, h = self.loop_config.context, self.loop_config.horizon
         if len(self._history) < c or any(p is None for _, p, _ in self._history):
             return None
@@ -294,7 +301,7 @@ class ControlLoop:
         plan = planned_poses(frame.state, context[-1][:3], q, ahead)  # (h, 6)
         poses = np.concatenate([context, plan])  # (c+h, 6)
         poses[:, 3:] = np.unwrap(poses[:, 3:], axis=0)  # Euler angles continuous over the window
-        return PredictionRequest(frames, poses, reference, frame.state, period, frame.capture_ns)
+        return PredictionRequest(frames, poses, reference, frame.state, period, frame.capture_ns, s_t)
 
 
 def pose6_to_quat(p: F64) -> F64:

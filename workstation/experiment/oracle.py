@@ -29,7 +29,7 @@ import numpy.typing as npt
 from protocol.messages import YawCommand
 from workstation.bridge.motion import MotionGenerator
 from workstation.bridge.watchdog import CommandWatchdog
-from workstation.control.loop import Locator, PredictionRequest, SHatPrediction
+from workstation.control.loop import Locator, PredictionRequest, SHatPrediction, current_location
 from workstation.sim.world import SimWorld
 
 F64 = npt.NDArray[np.float64]
@@ -116,5 +116,5 @@ class OracleForwardModel:
         future = np.where(np.isfinite(future), future, s_now)
         anchor = s_now
         if self.locator is not None:
-            anchor = float(np.asarray(self.locator.locate(request.frames[-1:], request.reference), float)[0])
+            anchor = current_location(request, self.locator)
         return SHatPrediction(np.clip(anchor + (future - s_now), 0.0, 1.0))

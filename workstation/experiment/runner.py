@@ -42,6 +42,7 @@ from workstation.control.loop import (
     PredictionRequest,
     SHatPrediction,
     SHatPredictor,
+    current_location,
 )
 from workstation.experiment.config import ExperimentConfig
 from workstation.experiment.metrics import trial_metrics
@@ -244,8 +245,7 @@ class AnchoredSHat:
             s_hat, frames = np.asarray(out.s_hat, float), out.frames
         else:
             s_hat, frames = np.asarray(out, float), None
-        s_t = float(np.asarray(self.locator.locate(request.frames[-1:], request.reference), float)[0])
-        return SHatPrediction(s_t + (s_hat - s_hat[0]), frames)
+        return SHatPrediction(current_location(request, self.locator) + (s_hat - s_hat[0]), frames)
 
 
 class TruthLocator:

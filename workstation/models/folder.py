@@ -248,6 +248,7 @@ def load_model_folder(directory: str | Path) -> ModelBundle:
     if clm.config.image_size != tfm.config.image_size:
         raise ModelFolderError(f"{d}: CLM takes {clm.config.image_size}px images, TFM makes "
                                f"{tfm.config.image_size}px")
+    # The exported-graph cache key: TFM and CLM only (the drift head runs eager, not exported).
     digest = hashlib.sha256("".join(manifest["files"][n]["sha256"]
                                     for n in (TFM_FILE, CLM_FILE, SCALER_FILE)).encode()).hexdigest()
     meta = manifest.get("meta")
