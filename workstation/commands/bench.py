@@ -20,6 +20,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from workstation.models import model_folder
+
 # The same tuples as workstation.models.inference's, repeated so that --help does not import torch.
 BACKENDS = ("auto", "eager", "openvino", "onnxruntime")
 PRECISIONS = ("default", "f32", "bf16")
@@ -71,8 +73,9 @@ EXAMPLE = "tfm-workstation bench --json runs/bench.json"
 def add_parser(subparsers: Any) -> None:
     p = subparsers.add_parser("bench", help="latency of the control step and the frame-to-command path",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--model", type=Path, default=None,
-                   help="model folder (default: workstation/models/default/, else random weights)")
+    p.add_argument("--model", type=model_folder, default=None,
+                   help="model folder or shipped name (default, small-tfm); default: the shipped default, "
+                        "else random weights")
     p.add_argument("--backend", choices=BACKENDS, default="auto")
     p.add_argument("--precision", choices=PRECISIONS, default="default",
                    help="default = the backend's own choice (OpenVINO: bf16 on AMX CPUs)")

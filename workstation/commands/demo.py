@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from protocol.settings import ConfigError
+from workstation.models import model_folder
 
 EXAMPLE = "tfm-workstation demo --zones 1,2 --out runs/demo"
 
@@ -43,7 +44,8 @@ def add_parser(sub: Any) -> None:
                         "finger agent each, one controller for all; a table per finger (default 1)")
     p.add_argument("--scene", choices=("single", "cluster"), default="single")
     p.add_argument("--seed", type=int, default=7, help="scene seed of the first push of each bridge")
-    p.add_argument("--model", type=Path, metavar="DIR", help="model folder (default: the shipped default)")
+    p.add_argument("--model", type=model_folder, metavar="DIR",
+                   help="model folder or shipped name (default, small-tfm); default: the shipped default")
     p.add_argument("--backend", default="auto", choices=("auto", "eager", "openvino", "onnxruntime"),
                    help="the controller's inference path (default auto)")
     p.add_argument("--config", type=Path, metavar="FILE",

@@ -17,6 +17,8 @@ import logging
 from pathlib import Path
 from typing import Any
 
+from workstation.models import model_folder
+
 log = logging.getLogger(__name__)
 
 
@@ -27,7 +29,8 @@ EXAMPLE = ("tfm-workstation eval --model workstation/models/default "
 def add_parser(subparsers: Any) -> None:
     p = subparsers.add_parser("eval", help="offline metrics of a model on a dataset", description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--model", type=Path, default=None, help="model folder (default: the shipped default)")
+    p.add_argument("--model", type=model_folder, default=None,
+                   help="model folder or shipped name (default, small-tfm); default: the shipped default")
     p.add_argument("--data", type=Path, required=True, help="dataset folder of episodes")
     p.add_argument("--json", type=Path, help="write the result object here")
     p.add_argument("--stride", type=int, default=4,
@@ -40,7 +43,7 @@ def add_parser(subparsers: Any) -> None:
                    help="auto: a GPU when torch sees one, else the CPU (as train)")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: all)")
     p.add_argument("--cache", type=Path, help="decoded-frame cache folder (default DATA/.cache-64)")
-    p.add_argument("--against", type=Path, default=None, metavar="FULL_DIR",
+    p.add_argument("--against", type=model_folder, default=None, metavar="FULL_DIR",
                    help="instead: compare --model's TFM (a smaller option) with this folder's TFM on "
                         "the same windows, both read by FULL_DIR's CLM: mean |s difference| and "
                         "image MAE between the two rollouts")

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from protocol.settings import ConfigError
+from workstation.models import model_folder
 
 log = logging.getLogger(__name__)
 
@@ -108,7 +109,8 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--markdown", type=Path, metavar="FILE", help="also write the tables to FILE")
     p.add_argument("--plots", type=Path, metavar="DIR", help="write Fig. 6.4-style PNGs into DIR")
     p.add_argument("--rerun", type=_rerun, metavar="save:FILE", help="record every trial to a .rrd")
-    p.add_argument("--model", type=Path, metavar="DIR", help="model folder (default: the shipped default)")
+    p.add_argument("--model", type=model_folder, metavar="DIR",
+                   help="model folder or shipped name (default, small-tfm); default: the shipped default")
     p.add_argument("--backend", default="auto", choices=("auto", "eager", "openvino", "onnxruntime"),
                    help="inference path for TFM and CLM (default auto, as `run`)")
     p.add_argument("--threads", type=int, default=None, help="CPU threads for inference (default: all)")

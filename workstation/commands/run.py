@@ -29,12 +29,12 @@ import sys
 import threading
 import time
 from dataclasses import replace
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from protocol import keys
 from protocol.transport import add_connection_args
 from workstation.commands.common import add_push_arg, parse_push
+from workstation.models import model_folder
 
 __all__ = ["add_parser", "parse_push", "run"]
 
@@ -54,8 +54,10 @@ def add_parser(subparsers: Any) -> None:
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--controller", choices=("open-loop", "pd", "dfpc"),
                    help="control law (default: [controller] kind, else dfpc)")
-    p.add_argument("--model", type=Path, default=None,
-                   help="model folder (TFM + CLM + scalers; default workstation/models/default)")
+    p.add_argument("--model", type=model_folder, default=None,
+                   help="model folder (TFM + CLM + scalers) or shipped name (default, small-tfm); without "
+                        "it, the default, or small-tfm when the thesis chain's step cannot keep up "
+                        "(docs/fleet.md)")
     p.add_argument("--backend", default="auto", choices=("auto", "eager", "openvino", "onnxruntime"),
                    help="inference backend (default auto: the fastest one built)")
     p.add_argument("--finger-id", default=keys.DEFAULT_FINGER_ID)
@@ -145,13 +147,37 @@ def _stack(args: argparse.Namespace) -> tuple[ControlStack, ControlLoop] | int:
         log.info("d-FPC: s_hat from %s, %s derivative", stack.controller.dfpc_s_hat,
                  stack.controller.dfpc_derivative)
     if stack.models is not None:
-        t0, graphs = time.monotonic(), stack.graphs()
-        stack.models.predictor.warm_up(graphs)  # before the first frame, not at first contact
-        log.info("graphs %s ready in %.1f s", ", ".join(graphs), time.monotonic() - t0)
-        from workstation.live.fleet import check_step_time
+        _warm(stack)
+        from workstation.live.fleet import pick_for_frame_rate
 
-        check_step_time(stack, fingers=getattr(args, "fleet_size", 1))
+        picked = pick_for_frame_rate(stack, lambda: _smaller_tfm(args), getattr(args, "fleet_size", 1),
+                                     may_switch=args.model is None)
+        if picked is not stack:
+            stack, loop = picked, picked.loop()
     return stack, loop
+
+
+def _warm(stack: ControlStack) -> None:
+    assert stack.models is not None
+    t0, graphs = time.monotonic(), stack.graphs()
+    stack.models.predictor.warm_up(graphs)  # before the first frame, not at first contact
+    log.info("graphs %s ready in %.1f s", ", ".join(graphs), time.monotonic() - t0)
+
+
+def _smaller_tfm(args: argparse.Namespace) -> ControlStack | None:
+    """The shipped smaller TFM's stack (its own gains, ``--config`` laid over them), warm; None
+    when it cannot be loaded (the reason logged)."""
+    from workstation.control.stack import load_models, load_stack
+    from workstation.models import SMALL_TFM_DIR
+
+    try:
+        models = load_models(SMALL_TFM_DIR, args.backend, args.threads)
+        stack = load_stack(models, args.config, args.controller, model_dir=SMALL_TFM_DIR)
+    except (ValueError, RuntimeError, OSError) as exc:
+        log.warning("the smaller TFM (%s) cannot be used: %s", SMALL_TFM_DIR, exc)
+        return None
+    _warm(stack)
+    return stack
 
 
 def run(args: argparse.Namespace) -> int:

@@ -137,24 +137,68 @@ def measure_step_ms(stack: Any, steps: int = STARTUP_STEPS) -> float | None:
     return float(np.percentile(samples, 50))
 
 
-def check_step_time(stack: Any, fingers: int = 1, frame_period_s: float = FRAME_PERIOD_S) -> float | None:
-    """Measure the step at start-up and warn when ``fingers`` of them (unbatched, the worst case)
-    do not fit in a frame period; returns the p50 (ms)."""
+def check_step_time(stack: Any, fingers: int = 1, frame_period_s: float = FRAME_PERIOD_S, *,
+                    warn: bool = True) -> float | None:
+    """Measure the step at start-up and warn (unless ``warn`` is False: the caller has a
+    fallback to try) when ``fingers`` of them (unbatched, the worst case) do not fit in a frame
+    period; returns the p50 (ms)."""
     ms = measure_step_ms(stack)
     if ms is None:
         return None
     budget = frame_period_s * 1e3
-    models = stack.models
-    what = f"{stack.controller.kind} prediction on {models.backend} {models.precision}"
+    what = _what(stack)
     if ms * fingers > budget:
-        log.warning("the predictor cannot keep up with the frame rate: %s takes %.1f ms p50 a frame "
-                    "x %d finger(s) = %.1f ms against a %.1f ms frame period; frames will be skipped "
-                    "(choose a smaller model, fewer fingers per process, or faster hardware: "
-                    "docs/fleet.md)", what, ms, fingers, ms * fingers, budget)
+        if warn:
+            log.warning("the predictor cannot keep up with the frame rate: %s takes %.1f ms p50 a "
+                        "frame x %d finger(s) = %.1f ms against a %.1f ms frame period; frames will "
+                        "be skipped (choose a smaller model, fewer fingers per process, or faster "
+                        "hardware: docs/fleet.md)", what, ms, fingers, ms * fingers, budget)
     else:
         log.info("start-up step: %s %.2f ms p50 a frame (x %d finger(s) within the %.1f ms frame "
                  "period)", what, ms, fingers, budget)
     return ms
+
+
+def _what(stack: Any) -> str:
+    models = stack.models
+    where = f" from {models.path}" if getattr(models, "path", None) is not None else ""
+    return f"{stack.controller.kind} prediction{where} on {models.backend} {models.precision}"
+
+
+def runs_the_tfm(stack: Any) -> bool:
+    """Whether the configured controller runs the TFM's step each frame (the thesis's chain)."""
+    return "step" in stack.graphs()
+
+
+def pick_for_frame_rate(stack: Any, fallback: Any, fingers: int = 1,
+                        frame_period_s: float | None = None, *, may_switch: bool = True) -> Any:
+    """The start-up check, with a choice: measure the configured predictor and, when it cannot
+    keep up, runs the TFM's step and ``may_switch`` (the user named no model folder), build
+    ``fallback()`` (a warm stack with the shipped smaller TFM, or None), measure it too and keep
+    the faster of the two. The choice and both figures go to the log; an explicit ``--model``
+    is never replaced, only warned about. ``frame_period_s`` defaults to the cameras' nominal
+    ``FRAME_PERIOD_S``."""
+    if frame_period_s is None:
+        frame_period_s = FRAME_PERIOD_S
+    switchable = may_switch and stack.models is not None and runs_the_tfm(stack)
+    ms = check_step_time(stack, fingers, frame_period_s, warn=not switchable)
+    budget = frame_period_s * 1e3
+    if not switchable or ms is None or ms * fingers <= budget:
+        return stack
+    other = fallback()
+    other_ms = None if other is None else check_step_time(other, fingers, frame_period_s, warn=False)
+    if other is None or other_ms is None or other_ms >= ms:
+        log.warning("the predictor cannot keep up with the frame rate: %s takes %.1f ms p50 a frame "
+                    "x %d finger(s) against a %.1f ms frame period, and no smaller TFM is faster%s; "
+                    "frames will be skipped (docs/fleet.md)", _what(stack), ms, fingers, budget,
+                    "" if other_ms is None else f" ({other_ms:.1f} ms)")
+        return stack
+    fits = other_ms * fingers <= budget
+    log.warning("picked the smaller TFM: %s takes %.1f ms p50 a frame x %d finger(s), more than "
+                "the %.1f ms frame period; %s takes %.1f ms%s (pass --model to keep a folder "
+                "whatever its speed; docs/fleet.md)", _what(stack), ms, fingers, budget,
+                _what(other), other_ms, "" if fits else ", still too slow: frames will be skipped")
+    return other
 
 
 # -- `tfm-workstation run --fingers ...` ------------------------------------------------------
