@@ -19,11 +19,13 @@ from tests.waiting import wait_until
 KEY = "tfm/test/messages"
 
 
-def _wait_matched(pub_session: zenoh.Session, key: str) -> None:
-    """Wait until the publisher side sees a subscriber for ``key`` (route established)."""
+def _wait_matched(pub_session: zenoh.Session, key: str, matched: bool = True) -> None:
+    """Wait until the publisher side sees a subscriber for ``key`` (route established), or,
+    with ``matched=False``, sees none any more (the last one's undeclaration has arrived)."""
     pub = pub_session.declare_publisher(key)
     try:
-        wait_until(lambda: pub.matching_status.matching, 5.0, f"a subscriber on {key}")
+        wait_until(lambda: pub.matching_status.matching == matched, 5.0,
+                   f"{'a' if matched else 'no'} subscriber on {key}")
     finally:
         pub.undeclare()
 
@@ -53,6 +55,10 @@ def test_every_message_type_crosses_zenoh(module_pair: tuple[zenoh.Session, zeno
         got.append(m)
         arrived.set()
 
+    # The previous example's subscriber must be gone on a's side first: while its route is
+    # still there, a's publisher matches it, and the put below can go to it rather than to
+    # the new one, whose declaration is still on its way (seen once in CI under load).
+    _wait_matched(a, KEY, matched=False)
     with transport.Subscription(b, KEY, on_message) as sub:
         _wait_matched(a, KEY)
         with transport.MessagePublisher(a, KEY) as pub:
@@ -66,6 +72,7 @@ def test_each_type_at_least_once(module_pair: tuple[zenoh.Session, zenoh.Session
     seen: set[str] = set()
     examples = sample_messages()
     wanted = {m.TYPE for m in protocol.ALL_MESSAGES}
+    _wait_matched(a, KEY, matched=False)  # the last test's subscriber gone (see above)
     with transport.Subscription(b, KEY, lambda m: seen.add(type(m).TYPE)):
         _wait_matched(a, KEY)
         with transport.MessagePublisher(a, KEY, control=True) as pub:
