@@ -106,3 +106,16 @@ def test_the_pair_localiser_reads_a_drift_per_pair() -> None:
     with torch.no_grad():
         read = module.pair_read(pair, a, b)
     assert read.shape == (4,) and read.dtype == np.float64 and np.all(np.isfinite(read))
+
+
+def test_contact_scores_refuses_a_command_line_with_nothing_to_read(tmp_path: Path, capsys: Capture) -> None:
+    scores = _script("contact_scores")
+    with pytest.raises(SystemExit) as exc:
+        scores.main([])
+    assert exc.value.code == 2 and "--calibration DIR, --pushes DIR or both" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        scores.main(["--pushes", str(tmp_path / "nope")])
+    assert exc.value.code == 2 and "nope: no such folder" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        scores.main(["--pushes", str(tmp_path), "--top-fraction", "0"])
+    assert exc.value.code == 2 and "--top-fraction" in capsys.readouterr().err

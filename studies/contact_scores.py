@@ -1,0 +1,113 @@
+"""Study: how far above the image's noise does contact lift the contact score?
+
+    .venv/bin/python studies/contact_scores.py --calibration data/mem-calib --pushes data/mem-mix
+
+The controller's contact tracker (`workstation/control/contact.py`) declares contact when the
+score (the mean of the largest ``top_fraction`` of |frame - reference| on the 64 x 64 model
+image) crosses ``[contact] on_score``. This prints, from rig signals only (the dataset cache
+without the sim's truth):
+
+- for a calibration set (`tfm-workstation calibrate`): the score of the frames the robot's
+  kinematics put out of contact (the noise floor, against the episode's own reference), and of
+  the frames in contact, by press depth;
+- for recorded pushes: each push's highest score against its first frame, and the score of
+  its first frames after it (before any stem can touch).
+
+docs/experiments.md, "The membrane plant, a first look", reports its output.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+DEPTH_BINS_MM = ((0.0, 0.25), (0.25, 0.5), (0.5, 1.0), (1.0, 1.6), (1.6, 2.1), (2.1, 3.1))
+
+
+def _cache(folder: Path) -> Any:
+    from workstation.data.dataset import FrameCache
+
+    return FrameCache.build(folder)  # without the truth; reuses a cache that is already there
+
+
+def _image(frames: Any, i: int) -> np.ndarray:
+    return np.asarray(frames[i], dtype=np.float32) / 255.0
+
+
+def calibration_scores(folder: Path, top_fraction: float) -> dict[str, Any]:
+    from workstation.control.contact import displacement_score
+
+    cache = _cache(folder)
+    free, pressed = [], []
+    for e in cache.episodes:
+        ref = _image(cache.frames, e.reference)
+        for i in range(e.start, e.start + e.count):
+            score = displacement_score(_image(cache.frames, i), ref, top_fraction)
+            if np.isfinite(cache.labels[i, 0]):
+                pressed.append((score, float(cache.labels[i, 1]) * 1e3))
+            else:
+                free.append(score)
+    out: dict[str, Any] = {"no_contact": {"frames": len(free)}, "by_depth_mm": []}
+    if free:
+        out["no_contact"].update(p50=float(np.percentile(free, 50)), max=float(np.max(free)))
+    p = np.array(pressed).reshape(-1, 2)
+    for lo, hi in DEPTH_BINS_MM:
+        m = (p[:, 1] >= lo) & (p[:, 1] < hi)
+        if m.any():
+            q10, q50, q90 = np.percentile(p[m, 0], [10, 50, 90])
+            out["by_depth_mm"].append({"depth_mm": [lo, hi], "frames": int(m.sum()),
+                                       "p10": float(q10), "p50": float(q50), "p90": float(q90)})
+    return out
+
+
+def push_scores(folder: Path, top_fraction: float, episodes: int, first: int = 5) -> dict[str, Any]:
+    from workstation.control.contact import displacement_score
+
+    cache = _cache(folder)
+    peaks, early = [], []
+    for e in cache.episodes[:episodes]:
+        ref = _image(cache.frames, e.start)
+        scores = [displacement_score(_image(cache.frames, i), ref, top_fraction)
+                  for i in range(e.start, e.start + e.count)]
+        peaks.append(max(scores))
+        early += scores[1:first]
+    q10, q50, q90 = np.percentile(peaks, [10, 50, 90])
+    return {"pushes": len(peaks), "peak_p10": float(q10), "peak_p50": float(q50), "peak_p90": float(q90),
+            "first_frames_p99": float(np.percentile(early, 99))}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--calibration", type=Path, help="a calibration set (tfm-workstation calibrate)")
+    p.add_argument("--pushes", type=Path, help="recorded pushes (tfm-workstation record)")
+    p.add_argument("--episodes", type=int, default=40, help="pushes to read (default 40, the first)")
+    p.add_argument("--top-fraction", type=float, default=0.05, help="as [contact] top_fraction")
+    p.add_argument("--json", type=Path, help="also write the result here")
+    args = p.parse_args(argv)
+    if args.calibration is None and args.pushes is None:
+        p.error("give --calibration DIR, --pushes DIR or both")
+    for name in ("calibration", "pushes"):
+        folder = getattr(args, name)
+        if folder is not None and not folder.is_dir():
+            p.error(f"--{name}: {folder}: no such folder")
+    if not 0.0 < args.top_fraction <= 1.0 or args.episodes < 1:
+        p.error("--top-fraction must be in (0, 1] and --episodes >= 1")
+    result: dict[str, Any] = {"top_fraction": args.top_fraction}
+    if args.calibration is not None:
+        result["calibration"] = calibration_scores(args.calibration, args.top_fraction)
+    if args.pushes is not None:
+        result["pushes"] = push_scores(args.pushes, args.top_fraction, args.episodes)
+    text = json.dumps(result, indent=1)
+    print(text)
+    if args.json is not None:
+        args.json.write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
