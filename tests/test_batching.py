@@ -133,6 +133,42 @@ def test_a_finger_that_stops_asking_holds_nobody(predictor: ExportedPredictor) -
     assert server.stats.sizes[-1] == 1
 
 
+def test_fingers_whose_steps_outlast_active_s_still_batch_and_a_dead_one_still_drops_out(
+        predictor: ExportedPredictor) -> None:
+    """Rounds 0.12 s apart (a thesis-chain step on a CPU) against ``active_s`` 0.05 s: each finger
+    counts as active by its own interval between asks. With ``active_s`` alone every round was a
+    round of one (measured: batch mean 1.03 for two fingers of the smaller TFM's chain)."""
+    clock_lock = threading.Lock()
+    now = [0.0]
+
+    def clock() -> float:
+        with clock_lock:
+            return now[0]
+
+    def at(t: float) -> None:
+        with clock_lock:
+            now[0] = t
+
+    server = BatchedPredictor(predictor, window_s=3600.0, active_s=0.05, clock=clock)
+    a, b = server.client(), server.client()
+    (fa, _, ra), (fb, _, rb) = _windows(2, 4)
+    for t in (0.0, 0.12):  # the first two asks: no interval known yet, nobody waits
+        at(t)
+        a.drift(fa, ra)
+        b.drift(fb, rb)
+    assert server.stats.sizes == [1, 1, 1, 1]
+    at(0.24)  # a asked 0.12 s ago, longer than active_s but within 1.5 of its own interval
+    done = threading.Event()
+    threading.Thread(target=lambda: (b.drift(fb, rb), done.set()), daemon=True).start()
+    wait_until(lambda: bool(server._pending["drift"]), 10, "b's request")
+    a.drift(fa, ra)
+    wait_until(done.is_set, 10, "the round of a and b")
+    assert server.stats.sizes[-1] == 2
+    at(10.0)  # a died: 9.76 s since its last ask, far beyond 1.5 x 0.12 s
+    np.testing.assert_allclose(b.drift(fb, rb), predictor.drift(fb, rb), atol=1e-5)
+    assert server.stats.sizes[-1] == 1
+
+
 def test_an_error_reaches_every_waiter_and_the_next_round_runs(predictor: ExportedPredictor,
                                                                tmp_path: Path) -> None:
     server = BatchedPredictor(predictor, window_s=0.0)

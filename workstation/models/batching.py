@@ -6,9 +6,12 @@ knows). A call (``locate``, ``drift`` or ``step``) becomes a request; the first 
 round waits up to ``window_s`` (a fraction of a frame period) for the other *active* fingers'
 requests of the same kind, then runs them all as one batched call of the exported graph
 (``ExportedPredictor.locate_batch`` / ``drift_batch`` / ``step_batch``). A round of one is the
-ordinary single call. A finger is active while it asked within the last ``active_s``: a finger
-that stalls or dies drops out of the count after that, so the others wait for it at most one
-window a round, and never once it has gone (the window bounds the wait in any case).
+ordinary single call. A finger is active while it asked within the last ``active_s``, or within
+``ACTIVE_PERIODS`` of its own interval between asks when that is longer (a step slower than
+``active_s``, the thesis chain's on a CPU, would otherwise leave every finger out of every
+round, and rounds of one stay slow enough to keep it so). A finger that stalls or dies drops
+out of the count after that, so the others wait for it at most one window a round, and never
+once it has gone (the window bounds the wait in any case).
 
 The batched graphs compute, per finger, the same function as the single ones (tested), so
 batching changes the cost, not the result. Calls into the compiled graphs are serialised by
@@ -30,6 +33,9 @@ import numpy.typing as npt
 F32 = npt.NDArray[np.float32]
 KINDS = ("locate", "drift", "step")
 RING = 4096  # recent rounds kept for the batch-size and wait figures
+ACTIVE_PERIODS = 1.5  # ... or while it asked within this many of its own last ask intervals
+MAX_INTERVAL_S = 1.0  # an interval counts up to this: a finger back from a long stall is not
+#                       waited for long after it stalls again
 
 
 @dataclass
@@ -94,6 +100,7 @@ class BatchedPredictor:
         self._pending: dict[str, list[_Request]] = {k: [] for k in KINDS}
         self._leading = dict.fromkeys(KINDS, False)
         self._last_ask: dict[str, dict[int, float]] = {k: {} for k in KINDS}
+        self._interval: dict[str, dict[int, float]] = {k: {} for k in KINDS}  # between its last two asks
         self._clients: list[FleetClient] = []
         self.batching = all(hasattr(predictor, f"{k}_batch") for k in KINDS)
 
@@ -111,8 +118,9 @@ class BatchedPredictor:
                 self.predictor.warm_up_batched(graphs)
 
     def _expected(self, kind: str, now: float) -> int:
-        asked = self._last_ask[kind]
-        return max(1, sum(1 for t in asked.values() if now - t <= self.active_s))
+        asked, every = self._last_ask[kind], self._interval[kind]
+        return max(1, sum(1 for c, t in asked.items()
+                          if now - t <= max(self.active_s, ACTIVE_PERIODS * every.get(c, 0.0))))
 
     def submit(self, kind: str, client: int, args: tuple[Any, ...]) -> Any:
         """Run one request, batched with whatever coincides with it; returns its result."""
@@ -120,6 +128,9 @@ class BatchedPredictor:
         with self._cond:
             now = self._clock()
             expected = self._expected(kind, now)  # before this ask: a newcomer does not hold others
+            previous = self._last_ask[kind].get(client)
+            if previous is not None:
+                self._interval[kind][client] = min(now - previous, MAX_INTERVAL_S)
             self._last_ask[kind][client] = now
             self._pending[kind].append(req)
             lead = not self._leading[kind]
