@@ -11,7 +11,10 @@ without the sim's truth):
   kinematics put out of contact (the noise floor, against the episode's own reference), and of
   the frames in contact, by press depth;
 - for recorded pushes: each push's highest score against its first frame, and the score of
-  its first frames after it (before any stem can touch).
+  its first frames after it (before any stem can touch); with ``--sizes``, the same at other
+  image sizes than the models' 64 x 64 (the centre square resized, or ``full``: not resized),
+  decoded from the recorded JPEGs, to see whether a finer image would lift the signal above
+  the noise.
 
 docs/experiments.md, "The membrane plant, a first look", reports its output.
 """
@@ -81,12 +84,63 @@ def push_scores(folder: Path, top_fraction: float, episodes: int, first: int = 5
             "first_frames_p99": float(np.percentile(early, 99))}
 
 
+def push_scores_at(folder: Path, size: int | None, top_fraction: float, episodes: int,
+                   first: int = 5) -> dict[str, Any]:
+    """As :func:`push_scores` on the recorded JPEGs' centre square, resized to ``size`` (None:
+    the square as the camera gives it), one channel per colour as the model image has."""
+    import cv2
+
+    from protocol.images import frame_image
+    from protocol.messages import TactileFrame
+    from workstation.data.dataset import _decoded
+    from workstation.data.episode import list_episodes, read_episode
+
+    peaks, early = [], []
+    for ep in list_episodes(folder)[:episodes]:
+        frames, _ = _decoded(read_episode(ep).frames, TactileFrame)
+        frames.sort(key=lambda f: f.capture_wall_ns)
+        images = []
+        for f in frames:
+            im = frame_image(f).astype(np.float32) / 255.0
+            h, w = im.shape[:2]
+            side = min(h, w)
+            im = im[(h - side) // 2:(h - side) // 2 + side, (w - side) // 2:(w - side) // 2 + side]
+            if size is not None:
+                im = cv2.resize(im, (size, size), interpolation=cv2.INTER_AREA)
+            images.append(im)
+        diffs = [np.abs(im - images[0]).ravel() for im in images]
+        k = max(1, round(top_fraction * diffs[0].size))
+        scores = [float(np.partition(d, d.size - k)[-k:].mean()) for d in diffs]
+        peaks.append(max(scores))
+        early += scores[1:first]
+    noise = float(np.percentile(early, 99))
+    q10, q50, q90 = np.percentile(peaks, [10, 50, 90])
+    return {"size": size or "full", "pushes": len(peaks), "first_frames_p99": noise,
+            "peak_p10": float(q10), "peak_p50": float(q50), "peak_p90": float(q90),
+            "peak_p50_over_noise": float(q50) / noise if noise > 0 else None}
+
+
+def _sizes(text: str) -> list[int | None]:
+    out: list[int | None] = []
+    for item in text.split(","):
+        item = item.strip()
+        if item == "full":
+            out.append(None)
+        elif item.isdigit() and int(item) >= 8:
+            out.append(int(item))
+        else:
+            raise argparse.ArgumentTypeError(f"expected sizes >= 8 or 'full', comma-separated, got {text!r}")
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--calibration", type=Path, help="a calibration set (tfm-workstation calibrate)")
     p.add_argument("--pushes", type=Path, help="recorded pushes (tfm-workstation record)")
     p.add_argument("--episodes", type=int, default=40, help="pushes to read (default 40, the first)")
     p.add_argument("--top-fraction", type=float, default=0.05, help="as [contact] top_fraction")
+    p.add_argument("--sizes", type=_sizes, default=None, metavar="N,N,full",
+                   help="--pushes: also score the recorded JPEGs at these image sizes")
     p.add_argument("--json", type=Path, help="also write the result here")
     args = p.parse_args(argv)
     if args.calibration is None and args.pushes is None:
@@ -100,8 +154,13 @@ def main(argv: list[str] | None = None) -> int:
     result: dict[str, Any] = {"top_fraction": args.top_fraction}
     if args.calibration is not None:
         result["calibration"] = calibration_scores(args.calibration, args.top_fraction)
+    if args.sizes is not None and args.pushes is None:
+        p.error("--sizes needs --pushes DIR")
     if args.pushes is not None:
         result["pushes"] = push_scores(args.pushes, args.top_fraction, args.episodes)
+        if args.sizes is not None:
+            result["pushes_by_size"] = [push_scores_at(args.pushes, size, args.top_fraction,
+                                                       args.episodes) for size in args.sizes]
     text = json.dumps(result, indent=1)
     print(text)
     if args.json is not None:

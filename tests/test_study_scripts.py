@@ -119,3 +119,9 @@ def test_contact_scores_refuses_a_command_line_with_nothing_to_read(tmp_path: Pa
     with pytest.raises(SystemExit) as exc:
         scores.main(["--pushes", str(tmp_path), "--top-fraction", "0"])
     assert exc.value.code == 2 and "--top-fraction" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        scores.main(["--calibration", str(tmp_path), "--sizes", "64,full"])
+    assert exc.value.code == 2 and "--sizes needs --pushes" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        scores.main(["--pushes", str(tmp_path), "--sizes", "4"])
+    assert exc.value.code == 2 and "sizes >= 8" in capsys.readouterr().err
