@@ -151,21 +151,29 @@ def main(argv: list[str] | None = None) -> int:
             p.error(f"--{name}: {folder}: no such folder")
     if not 0.0 < args.top_fraction <= 1.0 or args.episodes < 1:
         p.error("--top-fraction must be in (0, 1] and --episodes >= 1")
-    result: dict[str, Any] = {"top_fraction": args.top_fraction}
-    if args.calibration is not None:
-        result["calibration"] = calibration_scores(args.calibration, args.top_fraction)
     if args.sizes is not None and args.pushes is None:
         p.error("--sizes needs --pushes DIR")
-    if args.pushes is not None:
-        result["pushes"] = push_scores(args.pushes, args.top_fraction, args.episodes)
-        if args.sizes is not None:
-            result["pushes_by_size"] = [push_scores_at(args.pushes, size, args.top_fraction,
-                                                       args.episodes) for size in args.sizes]
+    try:
+        result = _scores(args)
+    except ValueError as exc:  # EpisodeError and the dataset's own errors name the folder
+        p.error(str(exc))
     text = json.dumps(result, indent=1)
     print(text)
     if args.json is not None:
         args.json.write_text(text + "\n")
     return 0
+
+
+def _scores(args: argparse.Namespace) -> dict[str, Any]:
+    result: dict[str, Any] = {"top_fraction": args.top_fraction}
+    if args.calibration is not None:
+        result["calibration"] = calibration_scores(args.calibration, args.top_fraction)
+    if args.pushes is not None:
+        result["pushes"] = push_scores(args.pushes, args.top_fraction, args.episodes)
+        if args.sizes is not None:
+            result["pushes_by_size"] = [push_scores_at(args.pushes, size, args.top_fraction,
+                                                       args.episodes) for size in args.sizes]
+    return result
 
 
 if __name__ == "__main__":

@@ -125,3 +125,6 @@ def test_contact_scores_refuses_a_command_line_with_nothing_to_read(tmp_path: Pa
     with pytest.raises(SystemExit) as exc:
         scores.main(["--pushes", str(tmp_path), "--sizes", "4"])
     assert exc.value.code == 2 and "sizes >= 8" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:  # a folder with no episodes: one line, not a traceback
+        scores.main(["--pushes", str(tmp_path)])
+    assert exc.value.code == 2 and "no episodes" in capsys.readouterr().err
