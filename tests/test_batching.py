@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from tests.waiting import wait_until
-from workstation.models.batching import BatchedPredictor
+from workstation.models.batching import BatchedPredictor, FleetClient
 from workstation.models.clm import CLMConfig
 from workstation.models.drift import DriftConfig, DriftHead
 from workstation.models.folder import ModelBundle, random_bundle
@@ -102,14 +102,35 @@ def test_coinciding_requests_run_as_one_round(predictor: ExportedPredictor) -> N
     assert summary["batch_max"] == 3 and summary["rounds"] == len(server.stats.sizes)
 
 
+class _MovedClock:
+    """A clock the test moves, so "active" is decided without sleeping."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._now = 0.0
+
+    def __call__(self) -> float:
+        with self._lock:
+            return self._now
+
+    def at(self, t: float) -> None:
+        with self._lock:
+            self._now = t
+
+
+def _round_of_two(server: BatchedPredictor, a: FleetClient, b: FleetClient,
+                  wa: tuple[np.ndarray, np.ndarray], wb: tuple[np.ndarray, np.ndarray]) -> None:
+    """b asks first and waits for a (both active); a asks: one round of the two."""
+    done = threading.Event()
+    threading.Thread(target=lambda: (b.drift(*wb), done.set()), daemon=True).start()
+    wait_until(lambda: bool(server._pending["drift"]), 10, "b's request")
+    a.drift(*wa)
+    wait_until(done.is_set, 10, "the round of a and b")
+    assert server.stats.sizes[-1] == 2
+
+
 def test_a_finger_that_stops_asking_holds_nobody(predictor: ExportedPredictor) -> None:
-    clock_lock = threading.Lock()
-    now = [0.0]
-
-    def clock() -> float:  # a clock the test moves, so "active" is decided without sleeping
-        with clock_lock:
-            return now[0]
-
+    clock = _MovedClock()
     window_s = 3600.0  # a round that waited for the window would never end within the test
     server = BatchedPredictor(predictor, window_s=window_s, active_s=0.5, clock=clock)
     a, b = server.client(), server.client()
@@ -117,17 +138,10 @@ def test_a_finger_that_stops_asking_holds_nobody(predictor: ExportedPredictor) -
     a.drift(fa, ra)  # alone: nobody else was active
     b.drift(fb, rb)  # a newcomer waits for nobody either (a is active, but b counted itself out)
     assert server.stats.sizes == [1, 1]
-    with clock_lock:
-        now[0] = 0.1
-    done = threading.Event()
-    threading.Thread(target=lambda: (b.drift(fb, rb), done.set()), daemon=True).start()
+    clock.at(0.1)
     # Both active now: b waits for a (asked 0.1 s ago), and a asks: one round of two.
-    wait_until(lambda: bool(server._pending["drift"]), 10, "b's request")
-    a.drift(fa, ra)
-    wait_until(done.is_set, 10, "the round of a and b")
-    assert server.stats.sizes[-1] == 2
-    with clock_lock:
-        now[0] = 5.0  # a (a finger that died) has not asked for 4.9 s: no longer active
+    _round_of_two(server, a, b, (fa, ra), (fb, rb))
+    clock.at(5.0)  # a (a finger that died) has not asked for 4.9 s: no longer active
     result = b.drift(fb, rb)  # with a window of an hour, this returns only if it does not wait
     np.testing.assert_allclose(result, predictor.drift(fb, rb), atol=1e-5)
     assert server.stats.sizes[-1] == 1
@@ -138,33 +152,18 @@ def test_fingers_whose_steps_outlast_active_s_still_batch_and_a_dead_one_still_d
     """Rounds 0.12 s apart (a thesis-chain step on a CPU) against ``active_s`` 0.05 s: each finger
     counts as active by its own interval between asks. With ``active_s`` alone every round was a
     round of one (measured: batch mean 1.03 for two fingers of the smaller TFM's chain)."""
-    clock_lock = threading.Lock()
-    now = [0.0]
-
-    def clock() -> float:
-        with clock_lock:
-            return now[0]
-
-    def at(t: float) -> None:
-        with clock_lock:
-            now[0] = t
-
+    clock = _MovedClock()
     server = BatchedPredictor(predictor, window_s=3600.0, active_s=0.05, clock=clock)
     a, b = server.client(), server.client()
     (fa, _, ra), (fb, _, rb) = _windows(2, 4)
     for t in (0.0, 0.12):  # the first two asks: no interval known yet, nobody waits
-        at(t)
+        clock.at(t)
         a.drift(fa, ra)
         b.drift(fb, rb)
     assert server.stats.sizes == [1, 1, 1, 1]
-    at(0.24)  # a asked 0.12 s ago, longer than active_s but within 1.5 of its own interval
-    done = threading.Event()
-    threading.Thread(target=lambda: (b.drift(fb, rb), done.set()), daemon=True).start()
-    wait_until(lambda: bool(server._pending["drift"]), 10, "b's request")
-    a.drift(fa, ra)
-    wait_until(done.is_set, 10, "the round of a and b")
-    assert server.stats.sizes[-1] == 2
-    at(10.0)  # a died: 9.76 s since its last ask, far beyond 1.5 x 0.12 s
+    clock.at(0.24)  # a asked 0.12 s ago, longer than active_s but within 1.5 of its own interval
+    _round_of_two(server, a, b, (fa, ra), (fb, rb))
+    clock.at(10.0)  # a died: 9.76 s since its last ask, far beyond 1.5 x 0.12 s
     np.testing.assert_allclose(b.drift(fb, rb), predictor.drift(fb, rb), atol=1e-5)
     assert server.stats.sizes[-1] == 1
 
