@@ -68,15 +68,14 @@ def calibration_scores(folder: Path, top_fraction: float) -> dict[str, Any]:
     return out
 
 
-def push_scores(folder: Path, top_fraction: float, episodes: int, first: int = 5) -> dict[str, Any]:
+def _push_summary(pushes: Any, top_fraction: float, first: int) -> dict[str, Any]:
+    """Each push's highest score against its first frame and the scores of its first frames
+    after it, summarised; ``pushes`` yields each push's images as (3, H, W) in [0, 1]."""
     from workstation.control.contact import displacement_score
 
-    cache = _cache(folder)
     peaks, early = [], []
-    for e in cache.episodes[:episodes]:
-        ref = _image(cache.frames, e.start)
-        scores = [displacement_score(_image(cache.frames, i), ref, top_fraction)
-                  for i in range(e.start, e.start + e.count)]
+    for images in pushes:
+        scores = [displacement_score(im, images[0], top_fraction) for im in images]
         peaks.append(max(scores))
         early += scores[1:first]
     q10, q50, q90 = np.percentile(peaks, [10, 50, 90])
@@ -84,10 +83,17 @@ def push_scores(folder: Path, top_fraction: float, episodes: int, first: int = 5
             "first_frames_p99": float(np.percentile(early, 99))}
 
 
+def push_scores(folder: Path, top_fraction: float, episodes: int, first: int = 5) -> dict[str, Any]:
+    cache = _cache(folder)
+    pushes = ([_image(cache.frames, i) for i in range(e.start, e.start + e.count)]
+              for e in cache.episodes[:episodes])
+    return _push_summary(pushes, top_fraction, first)
+
+
 def push_scores_at(folder: Path, size: int | None, top_fraction: float, episodes: int,
                    first: int = 5) -> dict[str, Any]:
     """As :func:`push_scores` on the recorded JPEGs' centre square, resized to ``size`` (None:
-    the square as the camera gives it), one channel per colour as the model image has."""
+    the square as the camera gives it)."""
     import cv2
 
     from protocol.images import frame_image
@@ -95,29 +101,24 @@ def push_scores_at(folder: Path, size: int | None, top_fraction: float, episodes
     from workstation.data.dataset import _decoded
     from workstation.data.episode import list_episodes, read_episode
 
-    peaks, early = [], []
-    for ep in list_episodes(folder)[:episodes]:
-        frames, _ = _decoded(read_episode(ep).frames, TactileFrame)
-        frames.sort(key=lambda f: f.capture_wall_ns)
-        images = []
-        for f in frames:
-            im = frame_image(f).astype(np.float32) / 255.0
-            h, w = im.shape[:2]
-            side = min(h, w)
-            im = im[(h - side) // 2:(h - side) // 2 + side, (w - side) // 2:(w - side) // 2 + side]
-            if size is not None:
-                im = cv2.resize(im, (size, size), interpolation=cv2.INTER_AREA)
-            images.append(im)
-        diffs = [np.abs(im - images[0]).ravel() for im in images]
-        k = max(1, round(top_fraction * diffs[0].size))
-        scores = [float(np.partition(d, d.size - k)[-k:].mean()) for d in diffs]
-        peaks.append(max(scores))
-        early += scores[1:first]
-    noise = float(np.percentile(early, 99))
-    q10, q50, q90 = np.percentile(peaks, [10, 50, 90])
-    return {"size": size or "full", "pushes": len(peaks), "first_frames_p99": noise,
-            "peak_p10": float(q10), "peak_p50": float(q50), "peak_p90": float(q90),
-            "peak_p50_over_noise": float(q50) / noise if noise > 0 else None}
+    def square(f: TactileFrame) -> np.ndarray:
+        im = frame_image(f).astype(np.float32) / 255.0
+        h, w = im.shape[:2]
+        side = min(h, w)
+        im = im[(h - side) // 2:(h - side) // 2 + side, (w - side) // 2:(w - side) // 2 + side]
+        if size is not None:
+            im = cv2.resize(im, (size, size), interpolation=cv2.INTER_AREA)
+        return np.ascontiguousarray(im.transpose(2, 0, 1))  # (3, H, W), as the model image
+
+    def pushes() -> Any:
+        for ep in list_episodes(folder)[:episodes]:
+            frames, _ = _decoded(read_episode(ep).frames, TactileFrame)
+            yield [square(f) for f in sorted(frames, key=lambda f: f.capture_wall_ns)]
+
+    out = _push_summary(pushes(), top_fraction, first)
+    noise = out["first_frames_p99"]
+    return {"size": size or "full", **out,
+            "peak_p50_over_noise": out["peak_p50"] / noise if noise > 0 else None}
 
 
 def _sizes(text: str) -> list[int | None]:
