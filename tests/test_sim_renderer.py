@@ -201,6 +201,27 @@ def test_noise_is_deterministic_and_seeded() -> None:
     assert not np.array_equal(a, c) and not np.array_equal(a, d)
 
 
+def test_no_two_frames_of_a_push_share_their_noise() -> None:
+    """The sim steps 1 ms and renders at 60 Hz, so frame indices advance by 16 or 17 steps. A
+    short bank of noise frames cycled by index repeated every third frame's noise exactly (copy
+    last then scored zero on the noise); every frame's noise must be its own."""
+    seed = 5
+    clean = TactileRenderer(RendererConfig(noise_std=0.0), seed=seed).render(()).astype(np.float32)
+    r = TactileRenderer(seed=seed)
+    indices = [round(i * 1000 / 60) for i in range(48)]  # 0, 17, 33, 50, ...: 0.8 s of frames
+    noise = np.stack([r.render((), frame_index=k).astype(np.float32) - clean for k in indices])
+    flat = noise.reshape(len(indices), -1)
+    assert 1.4 < float(flat.std()) < 2.6  # the configured 2 DN, less what saturates at black
+    corr = np.corrcoef(flat)
+    off_diagonal = corr[~np.eye(len(indices), dtype=bool)]
+    assert float(np.abs(off_diagonal).max()) < 0.05, "two frames share their noise"
+    # and on the models' 64 x 64 view, where the noise averages down, still frame by frame
+    small = np.stack([to_model_image(np.clip(clean + n, 0, 255).astype(np.uint8)).astype(np.float32)
+                      for n in noise])
+    diffs = np.abs(np.diff(small, axis=0)).mean(axis=(1, 2, 3))
+    assert float(diffs.min()) > 0.5 * float(np.median(diffs))
+
+
 def test_s_can_be_read_off_the_64x64_model_image() -> None:
     """Nearest-template localisation on the models' input recovers s at other forces and noise."""
     r = TactileRenderer(seed=3)

@@ -263,7 +263,20 @@ def titled(img: npt.NDArray[np.uint8], title: str, bar_px: int = 36) -> npt.NDAr
     return np.concatenate([bar, img], axis=0)
 
 
-NOISE_BANK = 16  # distinct noise frames; cheaper than drawing fresh noise at 60 Hz
+#: Sensor noise: one noise field twice the image's size each way, and per frame a window of it at
+#: an offset drawn from (seed, frame index). Cheaper than fresh noise at 60 Hz (a view, no
+#: draw), and, unlike a short bank of noise frames cycled by index, no two frames of a push share
+#: their noise: the sim steps 1 ms, so a 60 Hz frame index advances by 16 or 17 steps, and a bank
+#: of 16 repeated every third frame's noise exactly (a forward model could "predict" it).
+NOISE_FIELD_SCALE = 2
+
+
+def _mix64(x: int) -> int:
+    """splitmix64's finaliser: a well-spread 64-bit hash of an integer."""
+    x &= 0xFFFFFFFFFFFFFFFF
+    x = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) & 0xFFFFFFFFFFFFFFFF
+    x = ((x ^ (x >> 27)) * 0x94D049BB133111EB) & 0xFFFFFFFFFFFFFFFF
+    return x ^ (x >> 31)
 
 
 class TactileRenderer:
@@ -303,10 +316,20 @@ class TactileRenderer:
     def _build_noise(self, seed: int) -> None:
         c = self.config
         rng = np.random.default_rng([seed, 7])
-        noise = rng.standard_normal((NOISE_BANK, c.height_px, c.width_px), dtype=np.float32)
+        shape = (NOISE_FIELD_SCALE * c.height_px, NOISE_FIELD_SCALE * c.width_px)
+        noise = rng.standard_normal(shape, dtype=np.float32)
         noise = np.clip(np.rint(noise * np.float32(c.noise_std)), -255, 255)
         self._noise_up = np.maximum(noise, 0).astype(np.uint8)
         self._noise_down = np.maximum(-noise, 0).astype(np.uint8)
+        self._noise_seed = _mix64(seed * 0x9E3779B97F4A7C15 + 0x5EED)
+
+    def noise_offset(self, frame_index: int) -> tuple[int, int]:
+        """The (row, column) of the noise field's window for this frame: a hash of (seed, index)."""
+        c = self.config
+        h = _mix64(self._noise_seed ^ (frame_index & 0xFFFFFFFFFFFFFFFF))
+        rows = (NOISE_FIELD_SCALE - 1) * c.height_px + 1
+        cols = (NOISE_FIELD_SCALE - 1) * c.width_px + 1
+        return (h >> 32) % rows, (h & 0xFFFFFFFF) % cols
 
     # -- geometry ------------------------------------------------------------------------------
 
@@ -431,8 +454,9 @@ class TactileRenderer:
                         shift=shift)
         # Integer, saturating OpenCV arithmetic: a third of the cost of doing this in float numpy.
         gray = cv2.multiply(cv2.add(self._background_u8, layer), self._lens_u8, scale=1.0 / 255.0)
-        k = frame_index % NOISE_BANK
-        gray = cv2.subtract(cv2.add(gray, self._noise_up[k]), self._noise_down[k])
+        r0, c0 = self.noise_offset(frame_index)
+        window = np.s_[r0:r0 + gray.shape[0], c0:c0 + gray.shape[1]]
+        gray = cv2.subtract(cv2.add(gray, self._noise_up[window]), self._noise_down[window])
         return cv2.LUT(cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR), self._tint_lut)
 
     def marker_image_positions(self, contacts: Sequence[MembraneContact] = ()) -> Array:
