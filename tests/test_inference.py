@@ -190,16 +190,16 @@ def test_exported_drift_head_matches_eager(small: ModelBundle, cache_dir: Path) 
         ExportedPredictor(small, "onnxruntime", threads=1, cache_dir=cache_dir).drift(frames[0:3], reference)
 
 
-@pytest.mark.parametrize("output", ["thesis", "warp"])
+@pytest.mark.parametrize("output", ["thesis", "warp", "denoise"])
 def test_exported_output_options_match_eager(cache_dir: Path, output: str) -> None:
-    """Both output stages (models/tfm.py) export and match the reference."""
+    """Every output stage (models/tfm.py) exports and matches the reference."""
     cfg = TFMConfig(context=3, horizon=4, image_size=32, enc_channels=(16, 32), dec_channels=16,
                     output=output)
     torch.manual_seed(2)
     tfm = TFM(cfg)
     with torch.no_grad():  # leave the "copy last" start: some change and some warp to compute
         torch.nn.init.normal_(tfm.skip.weight, std=0.02)
-        if output == "warp":
+        if output != "thesis":
             torch.nn.init.normal_(tfm.warp.weight, std=0.05)
     bundle = bundle_from_modules(tfm, CLM(CLMConfig(image_size=32)), PoseScaler((-1.0,) * 6, (1.0,) * 6))
     frames, poses, reference = _small_inputs()
@@ -209,8 +209,14 @@ def test_exported_output_options_match_eager(cache_dir: Path, output: str) -> No
         for i in range(2):
             want, got = eager.step(frames[i:i + 3], poses[i:i + 7], reference), fast.step(
                 frames[i:i + 3], poses[i:i + 7], reference)
-            assert np.abs(got.pred - want.pred).max() <= 1e-4, backend
-            assert np.abs(got.s_pred - want.s_pred).max() <= 1e-4, backend
+            if output == "denoise":  # on the 8-bit grid: a float's last bit may round a pixel apart
+                assert np.mean(np.abs(got.pred - want.pred) > 1e-4) < 1e-3, backend
+                assert np.abs(got.pred - want.pred).max() <= 1 / 255 + 1e-4, backend
+                assert np.abs(got.s_pred - want.s_pred).max() <= 1e-3, backend
+                assert np.allclose(want.pred * 255, np.round(want.pred * 255), atol=1e-3)
+            else:
+                assert np.abs(got.pred - want.pred).max() <= 1e-4, backend
+                assert np.abs(got.s_pred - want.s_pred).max() <= 1e-4, backend
             last = np.repeat(frames[i + 2][None], 4, axis=0)
             assert np.abs(want.pred - last).max() > 1e-3  # the output stage did something
 

@@ -81,6 +81,25 @@ def test_tfm_is_causal_in_the_planned_poses() -> None:
     assert float((a[:, 2] - b[:, 2]).abs().max()) > 1e-6
 
 
+def test_denoise_output_starts_as_the_rounded_context_mean() -> None:
+    """The denoise stage warps the context mean and emits frames on the 8-bit grid; untrained,
+    every predicted frame is the context mean rounded to the grid, and gradients still flow."""
+    cfg = TFMConfig(context=3, horizon=4, image_size=16, enc_channels=(8, 16), dec_channels=8,
+                    output="denoise")
+    tfm = TFM(cfg)
+    frames = torch.rand(2, 7, 3, 16, 16)
+    with torch.no_grad():
+        pred = tfm(frames, torch.rand(2, 7, 6))
+    mean = frames[:, :3].mean(dim=1, keepdim=True)
+    want = torch.round(mean * 255) / 255
+    assert torch.allclose(pred, want.expand_as(pred), atol=1e-6)
+    assert not torch.allclose(pred[:, 0], frames[:, 2], atol=1e-3)  # not copy-last
+    torch.nn.init.normal_(tfm.warp.weight, std=0.05)
+    loss = (tfm(frames, torch.rand(2, 7, 6)) - frames[:, 3:]).abs().mean()
+    loss.backward()
+    assert tfm.warp.weight.grad is not None and float(tfm.warp.weight.grad.abs().sum()) > 0
+
+
 def test_warp_output_starts_as_copy_last_and_stays_in_range() -> None:
     """The warp stage (the shipped model's, the default) predicts the change to the current
     frame; untrained, no change."""

@@ -119,14 +119,33 @@ def test_init_from_a_thesis_model_into_the_warp_output(data: Path, tmp_path: Pat
               model_config=SMALL_TFM)
 
 
+@pytest.mark.parametrize("output", ["warp", "denoise"])
+def test_a_stage_that_training_only_makes_worse_keeps_its_start(data: Path, tmp_path: Path,
+                                                                 output: str) -> None:
+    """The warp and denoise stages start as a baseline (copy-last, the rounded context mean); the
+    start is scored as epoch 0, and a run whose epochs are all worse ships the start."""
+    out = tmp_path / output
+    base = dict(model="tfm", batch_size=2, stride=6, val_fraction=0.25, progress=False, output=output)
+    rec = train(data, out, TrainConfig(epochs=2, lr=0.5, **base), model_config=SMALL_TFM)  # type: ignore[arg-type]
+    history = json.loads((out / "training.json").read_text())["tfm"]
+    start = history["val_l1_at_start"]
+    assert all(e["val_loss"] > start for e in history["history"]), "lr 0.5 should only make it worse"
+    assert rec["best_epoch"] == 0 and rec["best_val_loss"] == pytest.approx(start)
+    tfm, _ = load_tfm(out)
+    with torch.no_grad():
+        assert float(tfm.warp.weight.abs().max()) == 0.0  # the saved model is the untouched start
+
+
 def test_a_smaller_tfm_from_the_command_line_and_its_distance_from_another(
         data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """``train tfm --enc-channels/--dec-channels`` builds the smaller TFM option, and
     ``eval --against`` scores it against another folder's TFM on the same windows."""
     from workstation.cli import main
 
+    # the thesis output: a warp stage that one epoch made worse keeps its copy-last start, and
+    # two copy-last folders would have nothing between them to measure
     common = ["--data", str(data), "--epochs", "1", "--batch-size", "2", "--stride", "6",
-              "--val-fraction", "0.25", "--threads", "1", "--no-progress", "--output", "warp"]
+              "--val-fraction", "0.25", "--threads", "1", "--no-progress", "--output", "thesis"]
     full, small = tmp_path / "full", tmp_path / "small"
     assert main(["train", "tfm", "--out", str(full), "--enc-channels", "8,16", "--dec-channels", "8",
                  *common]) == 0

@@ -27,6 +27,8 @@ import logging
 from pathlib import Path
 from typing import Any
 
+from workstation.models.tfm import OUTPUTS
+
 log = logging.getLogger(__name__)
 
 
@@ -66,9 +68,10 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--max-val-windows", type=int, default=0, help="TFM: validation subset (0: all)")
     p.add_argument("--no-identity-init", action="store_true",
                    help="TFM: plain random init of the skip conv (default: pass-through of the frame)")
-    p.add_argument("--output", choices=("thesis", "warp"), default="thesis",
-                   help="TFM output stage: the thesis's tanh skip (default; step 1 of the recipe) or "
-                        "warp (the change to the current frame + a local warp; see docs/models.md)")
+    p.add_argument("--output", choices=OUTPUTS, default="thesis",
+                   help="TFM output stage: the thesis's tanh skip (default; step 1 of the recipe), "
+                        "warp (the change to the current frame + a local warp) or denoise (the warp "
+                        "of the context mean, on the 8-bit grid); see docs/models.md")
     p.add_argument("--enc-channels", type=_channels, default=None, metavar="A,B",
                    help="TFM: the two encoder convs' outputs (default 64,128, the thesis's); the second "
                         "is the first ConvLSTM's width. A smaller TFM for a CPU-only lab: docs/models.md. "

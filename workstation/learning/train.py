@@ -433,6 +433,16 @@ def _train_tfm(fc: FrameCache, data: Path, out: Path, cfg: TrainConfig, device: 
              "train_windows": min(len(pool), cfg.max_train_windows or len(pool)),
              "train_pool_windows": len(pool), "val_windows": len(val_ds),
              "init_from": {"folder": cfg.init_from, "digest": init_digest} if cfg.init_from else None}
+    if start_epoch == 0 and tcfg.output != "thesis":
+        # The start is a candidate too: the warp and denoise stages start as a baseline (copy-last,
+        # the rounded context mean), and a run that only gets worse keeps it, as "best epoch 0".
+        val_start = _run_epoch(val_step, windows_loader(val_ds, cfg.batch_size, False, 0), False, model,
+                               None, cfg.clip_norm, False, "val 0")
+        sizes["val_l1_at_start"] = val_start
+        log.info("epoch 0 (the start): val L1 %.5f (copy-last %.5f)", val_start, val_copy_last)
+        if math.isfinite(val_start):
+            history.best_val, history.best_epoch = val_start, 0
+            save_model_folder(out, tfm=_cpu_copy(model), scaler=scaler, half=cfg.fp16_weights)
     for epoch in _bar(range(start_epoch + 1, cfg.epochs + 1), cfg.progress, desc="TFM epochs",
                       unit="epoch", initial=start_epoch, total=cfg.epochs):
         t0 = time.monotonic()

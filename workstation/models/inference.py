@@ -67,13 +67,13 @@ from torch import Tensor, nn
 
 from workstation.models.drift import DriftHead
 from workstation.models.folder import ModelBundle
-from workstation.models.tfm import TFM
+from workstation.models.tfm import TFM, TFMConfig
 
 log = logging.getLogger(__name__)
 
 BACKENDS = ("auto", "eager", "openvino", "onnxruntime")
 PRECISIONS = ("default", "f32", "bf16")
-EXPORT_FORMAT = 3  # bump when the exported graphs change, so stale caches are not reused
+EXPORT_FORMAT = 4  # bump when the exported graphs change, so stale caches are not reused
 
 F32 = npt.NDArray[np.float32]
 
@@ -220,10 +220,12 @@ class _EncoderGraph(nn.Module):
         return self.tfm.encode(frame * 2.0 - 1.0)  # (1, 3, H, W) -> (1, 128, S, S)
 
 
-def _rollout(tfm: TFM, enc_old: Tensor, x_last01: Tensor, poses: Tensor) -> tuple[Tensor, Tensor]:
+def _rollout(tfm: TFM, enc_old: Tensor, x_last01: Tensor, poses: Tensor,
+             x_base01: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """TFM.forward for batch 1 with the older context frames given as encodings.
 
-    enc_old (c-1, 128, S, S), x_last01 (1, 3, H, W) in [0, 1], poses (c+h, 6)
+    enc_old (c-1, 128, S, S), x_last01 (1, 3, H, W) in [0, 1], poses (c+h, 6), x_base01 (1, 3,
+    H, W): what the first prediction changes (the context mean, ``denoise`` models only)
     -> encoding of x_last (1, 128, S, S), predictions (h, 3, H, W) in [0, 1].
     """
     cfg = tfm.config
@@ -234,13 +236,13 @@ def _rollout(tfm: TFM, enc_old: Tensor, x_last01: Tensor, poses: Tensor) -> tupl
     for t in range(c - 1):
         _, state = tfm.recur(enc_old[t:t + 1], poses[t:t + 1], poses[t + 1:t + 2], state)
     h2, state = tfm.recur(z_last, poses[c - 1:c], poses[c:c + 1], state)
-    prev = tfm.decode(h2, x_last)  # (1, 3, H, W) in [-1, 1]
+    prev = tfm.decode(h2, x_last if x_base01 is None else x_base01 * 2.0 - 1.0)  # (1, 3, H, W) in [-1, 1]
     outputs = [prev]
     for t in range(c, c + h - 1):
         h2, state = tfm.recur(tfm.encode(prev), poses[t:t + 1], poses[t + 1:t + 2], state)
         prev = tfm.decode(h2, prev)
         outputs.append(prev)
-    pred = (torch.cat(outputs, dim=0) + 1.0) * 0.5  # (h, 3, H, W) in [0, 1]
+    pred = (tfm.emit(torch.cat(outputs, dim=0)) + 1.0) * 0.5  # (h, 3, H, W) in [0, 1]
     return z_last, pred
 
 
@@ -249,8 +251,9 @@ class _RolloutGraph(nn.Module):
         super().__init__()
         self.tfm = tfm
 
-    def forward(self, enc_old: Tensor, x_last: Tensor, poses: Tensor) -> tuple[Tensor, Tensor]:
-        return _rollout(self.tfm, enc_old, x_last, poses)
+    def forward(self, enc_old: Tensor, x_last: Tensor, poses: Tensor,
+                x_base: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        return _rollout(self.tfm, enc_old, x_last, poses, x_base)
 
 
 class _StepGraph(nn.Module):
@@ -261,8 +264,8 @@ class _StepGraph(nn.Module):
         self.tfm, self.clm = tfm, clm
 
     def forward(self, enc_old: Tensor, x_last: Tensor, poses: Tensor,
-                reference: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        z_last, pred = _rollout(self.tfm, enc_old, x_last, poses)
+                reference: Tensor, x_base: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        z_last, pred = _rollout(self.tfm, enc_old, x_last, poses, x_base)
         diff = torch.cat([x_last, pred], dim=0) - reference  # (1+h, 3, H, W)
         return z_last, pred, self.clm(diff)  # s (1+h,): s_now, then s_pred
 
@@ -287,11 +290,12 @@ class _DriftGraph(nn.Module):
         return self.head.drift(frames[None], reference[None])[0]
 
 
-def _rollout_batched(tfm: TFM, enc_old: Tensor, x_last01: Tensor, poses: Tensor) -> tuple[Tensor, Tensor]:
+def _rollout_batched(tfm: TFM, enc_old: Tensor, x_last01: Tensor, poses: Tensor,
+                     x_base01: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """:func:`_rollout` for B windows at once (fingers of a fleet): the same function per window.
 
-    enc_old (B, c-1, 128, S, S), x_last01 (B, 3, H, W), poses (B, c+h, 6)
-    -> z_last (B, 128, S, S), pred (B, h, 3, H, W) in [0, 1].
+    enc_old (B, c-1, 128, S, S), x_last01 (B, 3, H, W), poses (B, c+h, 6), x_base01 (B, 3, H, W)
+    or None -> z_last (B, 128, S, S), pred (B, h, 3, H, W) in [0, 1].
     """
     cfg = tfm.config
     c, h = cfg.context, cfg.horizon
@@ -301,13 +305,13 @@ def _rollout_batched(tfm: TFM, enc_old: Tensor, x_last01: Tensor, poses: Tensor)
     for t in range(c - 1):
         _, state = tfm.recur(enc_old[:, t], poses[:, t], poses[:, t + 1], state)
     h2, state = tfm.recur(z_last, poses[:, c - 1], poses[:, c], state)
-    prev = tfm.decode(h2, x_last)
+    prev = tfm.decode(h2, x_last if x_base01 is None else x_base01 * 2.0 - 1.0)
     outputs = [prev]
     for t in range(c, c + h - 1):
         h2, state = tfm.recur(tfm.encode(prev), poses[:, t], poses[:, t + 1], state)
         prev = tfm.decode(h2, prev)
         outputs.append(prev)
-    return z_last, (torch.stack(outputs, dim=1) + 1.0) * 0.5
+    return z_last, (tfm.emit(torch.stack(outputs, dim=1)) + 1.0) * 0.5
 
 
 class _StepBatchGraph(nn.Module):
@@ -318,8 +322,8 @@ class _StepBatchGraph(nn.Module):
         self.tfm, self.clm = tfm, clm
 
     def forward(self, enc_old: Tensor, x_last: Tensor, poses: Tensor,
-                reference: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        z_last, pred = _rollout_batched(self.tfm, enc_old, x_last, poses)
+                reference: Tensor, x_base: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        z_last, pred = _rollout_batched(self.tfm, enc_old, x_last, poses, x_base)
         frames = torch.cat([x_last[:, None], pred], dim=1)  # (B, 1+h, 3, H, W)
         diff = (frames - reference[:, None]).flatten(0, 1)
         return z_last, pred, self.clm(diff).reshape(frames.shape[0], frames.shape[1])
@@ -407,7 +411,8 @@ BATCH_GRAPHS = ("step_batch", "drift_batch")
 MAX_BATCH = 64
 # What each graph takes and gives (the ONNX input and output names, in order):
 #   encoder: frame (1, 3, H, W)                               -> enc (1, 128, S, S)
-#   rollout: enc_old (c-1, 128, S, S), x_last, poses (c+h, 6) -> z_last, pred (h, 3, H, W)
+#   rollout: enc_old (c-1, 128, S, S), x_last, poses (c+h, 6) [, x_base]  -> z_last, pred (h, 3, H, W)
+#            (x_base, the context mean (1, 3, H, W), only for a `denoise` TFM)
 #   step:    the same + reference (3, H, W)                   -> z_last, pred, s (1+h,)
 #   clm:     frames (N, 3, H, W), reference; N dynamic        -> s (N,)
 #   drift:   frames (c, 3, H, W), reference                   -> drift (h,); the drift head's graph
@@ -426,6 +431,16 @@ def export_dir(bundle: ModelBundle, cache_dir: Path | None = None) -> Path:
 
 
 GraphSpec = tuple[nn.Module, tuple[Tensor, ...], list[str], list[str], dict[str, Any] | None]
+
+
+def takes_base(cfg: TFMConfig) -> bool:
+    """Whether the rollout graphs take ``x_base``, the context mean (``denoise`` models)."""
+    return cfg.output == "denoise"
+
+
+def _base(cfg: TFMConfig, frames: F32) -> list[F32]:
+    """The rollout graphs' ``x_base`` input for one window of c frames, if they take one."""
+    return [frames.mean(axis=0, keepdims=True, dtype=np.float32)] if takes_base(cfg) else []
 
 
 def _graph_spec(bundle: ModelBundle, name: str) -> GraphSpec:
@@ -447,11 +462,13 @@ def _graph_spec(bundle: ModelBundle, name: str) -> GraphSpec:
         return _EncoderGraph(tfm), (x_last,), ["frame"], ["enc"], None
     enc_old = torch.zeros(c - 1, cfg.enc_channels[1], cfg.latent_size, cfg.latent_size)
     poses = torch.zeros(c + h, cfg.pose_dim)
+    base: tuple[Tensor, ...] = (torch.rand(1, *img),) if takes_base(cfg) else ()
+    base_name = ["x_base"] if base else []
     if name == "rollout":
-        return _RolloutGraph(tfm), (enc_old, x_last, poses), ["enc_old", "x_last", "poses"], \
-            ["z_last", "pred"], None
-    return _StepGraph(tfm, bundle.clm), (enc_old, x_last, poses, ref), \
-        ["enc_old", "x_last", "poses", "reference"], ["z_last", "pred", "s"], None
+        return _RolloutGraph(tfm), (enc_old, x_last, poses, *base), \
+            ["enc_old", "x_last", "poses", *base_name], ["z_last", "pred"], None
+    return _StepGraph(tfm, bundle.clm), (enc_old, x_last, poses, ref, *base), \
+        ["enc_old", "x_last", "poses", "reference", *base_name], ["z_last", "pred", "s"], None
 
 
 def _batch_spec(bundle: ModelBundle, name: str) -> GraphSpec:
@@ -466,8 +483,10 @@ def _batch_spec(bundle: ModelBundle, name: str) -> GraphSpec:
         return _DriftBatchGraph(_drift_head(bundle)), (torch.rand(b, c, *img), ref), \
             ["frames", "reference"], ["drift"], {"frames": {0: batch}, "reference": {0: batch}}
     enc_old = torch.zeros(b, c - 1, cfg.enc_channels[1], cfg.latent_size, cfg.latent_size)
-    args = (enc_old, torch.rand(b, *img), torch.zeros(b, c + h, cfg.pose_dim), ref)
+    args: tuple[Tensor, ...] = (enc_old, torch.rand(b, *img), torch.zeros(b, c + h, cfg.pose_dim), ref)
     names = ["enc_old", "x_last", "poses", "reference"]
+    if takes_base(cfg):
+        args, names = (*args, torch.rand(b, *img)), [*names, "x_base"]
     return _StepBatchGraph(padded_tfm(bundle.tfm), bundle.clm), args, names, ["z_last", "pred", "s"], \
         {n: {0: batch} for n in names}
 
@@ -714,7 +733,8 @@ class ExportedPredictor:
     def predict(self, frames: F32, poses: F32) -> F32:
         f, p = _check_inputs(self.bundle, frames, poses)
         assert p is not None
-        z_last, pred = self._engine("rollout").run([self._encodings(f), f[-1:], p])
+        z_last, pred = self._engine("rollout").run([self._encodings(f), f[-1:], p,
+                                                    *_base(self.bundle.tfm_config, f)])
         self.cache.put(f[-1], z_last)
         return pred
 
@@ -729,7 +749,8 @@ class ExportedPredictor:
         f, p = _check_inputs(self.bundle, frames, poses)
         assert p is not None
         ref = _check_images(self.bundle, reference, "reference", batched=False)
-        z_last, pred, s = self._engine("step").run([self._encodings(f), f[-1:], p, ref])
+        z_last, pred, s = self._engine("step").run([self._encodings(f), f[-1:], p, ref,
+                                                     *_base(self.bundle.tfm_config, f)])
         self.cache.put(f[-1], z_last)
         return StepResult(pred=pred, s_pred=s[1:], s_now=float(s[0]))
 
@@ -775,8 +796,11 @@ class ExportedPredictor:
             ps.append(p)
             refs.append(_check_images(self.bundle, reference, "reference", batched=False))
             encs.append(owner._encodings(f))
+        bases = [np.concatenate(_base(self.bundle.tfm_config, f)) for f in fs] \
+            if takes_base(self.bundle.tfm_config) else []
         z_last, pred, s = self._engine("step_batch").run(
-            [np.stack(encs), np.stack([f[-1] for f in fs]), np.stack(ps), np.stack(refs)])
+            [np.stack(encs), np.stack([f[-1] for f in fs]), np.stack(ps), np.stack(refs),
+             *([np.stack(bases)] if bases else [])])
         out = []
         for i, owner in enumerate(owners):
             owner.cache.put(fs[i][-1], z_last[i:i + 1])

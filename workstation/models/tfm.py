@@ -25,6 +25,18 @@ clip(x_t + sum_k w_k (x_t shifted by k - x_t) + skip(decoded, x_t), -1, 1): a lo
 data-dependent warp of the current frame (the idea of Finn et al. 2016's DNA transformer),
 zero and so "copy last" at initialisation.
 
+``output="denoise"`` is the warp stage on two changes for a camera whose frames are mostly its
+own noise (the membrane plant: three quarters of copy-last's error at k = 10 is sensor noise,
+docs/experiments.md): the first prediction warps the *mean of the c context frames* (the
+noise averaged down) instead of the last one, and every emitted frame is rounded to the
+camera's 8-bit grid (an L1 against 8-bit frames is won on the grid: between two grey levels a
+prediction pays the fraction on every pixel). The rollout itself carries the unrounded frames;
+training passes the gradient through the rounding unchanged (a straight-through estimator),
+and keeps the skip conv's image channels at zero, so the change is a function of the decoded
+features and the warp alone.
+Untrained, it predicts the rounded context mean, a baseline ``tfm-workstation eval`` reports
+beside copy-last.
+
 Iterations t = 0 .. c-2 only build up the ConvLSTM state (their outputs are never
 used, so the decoder is not run for them); from t = c-1 on each output is a
 prediction, and after the context the model's own prediction is the next input
@@ -44,7 +56,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-OUTPUTS = ("thesis", "warp")
+OUTPUTS = ("thesis", "warp", "denoise")
 #: The 8 neighbour offsets (dy, dx) of the warp output, in the order of the warp head's channels.
 WARP_OFFSETS = tuple((dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dy, dx) != (0, 0))
 
@@ -60,7 +72,7 @@ class TFMConfig:
     conv_kernel: int = 5  # encoder / decoder / skip conv kernel (appendix B)
     lstm_kernel: int = 3  # ConvLSTM kernel (appendix B)
     pose_dim: int = 6  # x, y, z, yaw, pitch, roll, min-max scaled
-    output: str = "warp"  # output stage: "warp" (the shipped model's) | "thesis" (module docstring)
+    output: str = "warp"  # output stage: "warp" (the default) | "thesis" | "denoise" (module docstring)
 
     def __post_init__(self) -> None:
         if self.context < 1 or self.horizon < 1:
@@ -118,6 +130,13 @@ def zero_conv(conv: nn.Conv2d) -> None:
 LSTMState = tuple[Tensor, Tensor]  # (h, c), each (B, hidden, S, S)
 
 
+def _without_image_channels(grad: Tensor) -> Tensor:
+    """The skip conv's gradient with its image input channels (the second half) zeroed."""
+    grad = grad.clone()
+    grad[:, grad.shape[1] // 2:] = 0
+    return grad
+
+
 class ConvLSTMCell(nn.Module):
     """Appendix A: one conv over (input, h) gives the four gates."""
 
@@ -159,10 +178,15 @@ class TFM(nn.Module):
         self.skip = nn.Conv2d(2 * cfg.image_channels, cfg.image_channels, k, padding=pad)
         self.pool = nn.MaxPool2d(2, stride=2)
         self.up = nn.Upsample(scale_factor=2, mode="nearest")
-        if cfg.output == "warp":
+        if cfg.output in ("warp", "denoise"):
             self.warp = nn.Conv2d(cfg.dec_channels, len(WARP_OFFSETS), k, padding=pad)
             zero_conv(self.warp)
             zero_conv(self.skip)  # zero change to start with: the untrained model copies the last frame
+        if cfg.output == "denoise":
+            # The skip conv's image channels stay zero: a linear filter of the frame can only blur or
+            # rescale it, and each of Adam's steps on those 75 weights per channel changes every
+            # pixel by more than the frame's contact change there is to win (docs/models.md).
+            self.skip.weight.register_hook(_without_image_channels)
 
     # The three stages are public so that the fast path (workstation/models/inference.py) can
     # compose them differently (e.g. reuse encodings) while computing the same function.
@@ -199,6 +223,19 @@ class TFM(nn.Module):
                 return self._change(y.float(), x.float(), w.float())
         return self._change(y, x, w)
 
+    def first_base(self, context: Tensor) -> Tensor:
+        """What the first prediction changes: the last context frame, or with ``denoise`` the
+        mean of the c context frames. context (B, c, 3, H, W) in [-1, 1] -> (B, 3, H, W)."""
+        return context.mean(dim=1) if self.config.output == "denoise" else context[:, -1]
+
+    def emit(self, pred: Tensor) -> Tensor:
+        """The predictions as given out, [-1, 1] in and out: with ``denoise`` on the camera's
+        8-bit grid (straight-through: the forward value rounded, the gradient unchanged)."""
+        if self.config.output != "denoise":
+            return pred
+        q = torch.round((pred + 1.0) * 127.5) / 127.5 - 1.0
+        return pred + (q - pred).detach()
+
     def _change(self, y: Tensor, x: Tensor, w: Tensor) -> Tensor:
         """The warp output: x plus its predicted change, clipped to the image range."""
         out = x + self.skip(torch.cat([y, x], dim=1))  # (B, 3, H, W)
@@ -232,7 +269,8 @@ class TFM(nn.Module):
             x = x_all[:, t] if (t < c or teacher_forcing) else prev  # (B, 3, H, W)
             h2, state = self.recur(self.encode(x), poses[:, t], poses[:, t + 1], state)
             if t >= c - 1:
-                prev = self.decode(h2, x)
+                base = self.first_base(x_all[:, :c]) if t == c - 1 else x
+                prev = self.decode(h2, base)
                 outputs.append(prev)
-        pred = torch.stack(outputs, dim=1)  # (B, h, 3, H, W) in [-1, 1]
+        pred = self.emit(torch.stack(outputs, dim=1))  # (B, h, 3, H, W) in [-1, 1]
         return (pred + 1.0) * 0.5
