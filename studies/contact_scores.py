@@ -15,7 +15,8 @@ without the sim's truth):
   contact zone; with ``--sizes``, the same at other
   image sizes than the models' 64 x 64 (the centre square resized, or ``full``: not resized),
   decoded from the recorded JPEGs, to see whether a finer image would lift the signal above
-  the noise.
+  the noise; with ``--score-frames``, each push through the controller's own contact tracker at
+  ``[contact] score_frames`` = N (the score on the mean of the last N frames).
 
 docs/experiments.md, "The membrane plant, a first look", reports its output.
 """
@@ -100,6 +101,39 @@ def push_scores(folder: Path, top_fraction: float, episodes: int, first: int = 5
     return out
 
 
+def tracker_scores(folder: Path, top_fraction: float, score_frames: int, episodes: int,
+                   noise_frames: int = 10) -> dict[str, Any]:
+    """Each push's frames through the controller's own ``ContactTracker`` (its reference: the mean
+    of the first 5 frames; its score on the mean of the last ``score_frames``): the noise floor
+    (the first ``noise_frames`` scores once ``score_frames`` frames are in, before any stem
+    can touch), and each push's highest score, over all pushes and per planned zone."""
+    from workstation.control.config import ContactConfig
+    from workstation.control.contact import ContactTracker
+
+    cache = _cache(folder)
+    chosen = cache.episodes[:episodes]
+    cfg = ContactConfig(reference_frames=5, top_fraction=top_fraction, score_frames=score_frames,
+                        on_score=1e9, off_score=0.0)  # scores only: contact never declared
+    noise: list[float] = []
+    peaks: dict[str, list[float]] = {}
+    for e in chosen:
+        tracker = ContactTracker(cfg)
+        scores = [u.score for u in (tracker.update(_image(cache.frames, i))
+                                    for i in range(e.start, e.start + e.count)) if u.score is not None]
+        noise += scores[score_frames - 1:score_frames - 1 + noise_frames]
+        peaks.setdefault(str(e.meta.get("zone", "?")), []).append(max(scores))
+    floor = float(np.percentile(noise, 99))
+    out: dict[str, Any] = {"score_frames": score_frames, "top_fraction": top_fraction,
+                           "pushes": len(chosen), "noise_p99": floor, "noise_max": float(np.max(noise)),
+                           "by_zone": {}}
+    for zone, values in sorted(peaks.items()):
+        q10, q50, q90 = np.percentile(values, [10, 50, 90])
+        out["by_zone"][zone] = {"pushes": len(values), "peak_p10": float(q10), "peak_p50": float(q50),
+                                "peak_p90": float(q90), "peak_p10_over_noise": float(q10) / floor,
+                                "peak_p50_over_noise": float(q50) / floor}
+    return out
+
+
 def push_scores_at(folder: Path, size: int | None, top_fraction: float, episodes: int,
                    first: int = 5) -> dict[str, Any]:
     """As :func:`push_scores` on the recorded JPEGs' centre square, resized to ``size`` (None:
@@ -152,8 +186,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--top-fraction", type=float, default=0.05, help="as [contact] top_fraction")
     p.add_argument("--sizes", type=_sizes, default=None, metavar="N,N,full",
                    help="--pushes: also score the recorded JPEGs at these image sizes")
+    p.add_argument("--score-frames", type=str, default=None, metavar="N,N",
+                   help="--pushes: also run each push through the controller's contact tracker "
+                        "with [contact] score_frames = N (the mean of the last N frames)")
     p.add_argument("--json", type=Path, help="also write the result here")
     args = p.parse_args(argv)
+    if args.score_frames is not None:
+        try:
+            args.score_frames = [int(n) for n in args.score_frames.split(",")]
+        except ValueError:
+            p.error(f"--score-frames must be integers, got {args.score_frames!r}")
+        if args.pushes is None or not args.score_frames or min(args.score_frames) < 1:
+            p.error("--score-frames needs --pushes DIR and values >= 1")
     if args.calibration is None and args.pushes is None:
         p.error("give --calibration DIR, --pushes DIR or both")
     for name in ("calibration", "pushes"):
@@ -181,6 +225,9 @@ def _scores(args: argparse.Namespace) -> dict[str, Any]:
         result["calibration"] = calibration_scores(args.calibration, args.top_fraction)
     if args.pushes is not None:
         result["pushes"] = push_scores(args.pushes, args.top_fraction, args.episodes)
+        if args.score_frames is not None:
+            result["tracker"] = [tracker_scores(args.pushes, args.top_fraction, n, args.episodes)
+                                 for n in args.score_frames]
         if args.sizes is not None:
             result["pushes_by_size"] = [push_scores_at(args.pushes, size, args.top_fraction,
                                                        args.episodes) for size in args.sizes]

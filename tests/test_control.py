@@ -169,6 +169,33 @@ def test_displacement_score_and_tracker() -> None:
     assert ups[4].first_contact and ups[7].lost and ups[9].regained and not ups[9].first_contact
 
 
+def test_the_score_on_the_mean_of_recent_frames_lowers_the_noise_not_the_dent() -> None:
+    """``score_frames`` scores the mean of the last n frames: on the sim's own camera (fresh noise
+    every frame, the models' 64 x 64 view) the no-contact score falls, a held press's does not."""
+    from workstation.models.preprocess import to_model_image
+    from workstation.sim.renderer import MembraneContact, TactileRenderer, membrane_radius_m
+
+    r = TactileRenderer(seed=9)
+    radius = float(membrane_radius_m(0.5))  # a stem's press half way up the contact line
+    press = MembraneContact(point_F=np.array([0.030, radius, 0.0]), normal_force_n=0.15,
+                            shear_F=np.zeros(3))
+
+    def frames(contacts: tuple[MembraneContact, ...], first: int, n: int) -> list[np.ndarray]:
+        return [to_model_image(r.render(contacts, frame_index=17 * k)) for k in range(first, first + n)]
+
+    free, pressed = frames((), 0, 5 + 12), frames((press,), 40, 12)
+    peaks = {}
+    for n in (1, 3):
+        tracker = ContactTracker(ContactConfig(reference_frames=5, score_frames=n, on_score=0.5,
+                                               off_score=0.4))
+        scores = [tracker.update(f).score for f in free + pressed]
+        peaks[n] = (max(scores[5 + n:17]), min(scores[17 + n:]))  # (noise, dent) once n are in
+    assert peaks[3][0] < 0.8 * peaks[1][0]  # the noise floor falls
+    assert peaks[3][1] > 0.9 * peaks[1][1]  # the dent does not
+    with pytest.raises(ValueError, match="score_frames"):
+        ContactConfig(score_frames=0)
+
+
 def state_at(t_ns: int, y: float, push: PushSpec | None, push_t_s: float) -> RobotState:
     return RobotState(robot_id="panda0", seq=0, stamp_wall_ns=t_ns, stamp_mono_ns=t_ns,
                       position_m=(0.4, y, 0.3), orientation_xyzw=(0.0, 0.0, 0.0, 1.0),

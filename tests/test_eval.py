@@ -82,12 +82,13 @@ def test_eval_on_a_tiny_dataset_by_hand(tmp_path: Path, zero_model: Path) -> Non
     res = evaluate(zero_model, data, stride=1, batch_size=4, progress=False)
     fc = FrameCache.build(data, truth=True)
     # By hand: windows of 15 in episodes of 17 frames start at 0, 1, 2.
-    targets, lasts = [], []
+    targets, lasts, contexts = [], [], []
     for e in fc.episodes:
         for k in range(3):
             w = fc.frames[e.start + k:e.start + k + 15].astype(np.float64) / 255.0
             targets.append(w[5:])
             lasts.append(np.repeat(w[4:5], 10, axis=0))
+            contexts.append(w[:5])
     t = np.stack(targets)  # (6, 10, 3, 64, 64)
     assert res["frames"] == 6 * 10 and res["horizon"] == 10
     assert res["mae"] == pytest.approx(np.abs(0.5 - t).mean(), rel=1e-6)
@@ -100,8 +101,11 @@ def test_eval_on_a_tiny_dataset_by_hand(tmp_path: Path, zero_model: Path) -> Non
     assert base["mae"] == pytest.approx(np.abs(last - t).mean(), rel=1e-6)
     assert base["per_step"][0]["mae"] == pytest.approx(np.abs(last[:, 0] - t[:, 0]).mean(), rel=1e-6)
     assert [p["k"] for p in res["per_step"]] == list(range(1, 11))
+    mean = np.round(np.stack(contexts).mean(axis=1, keepdims=True) * 255) / 255  # (6, 1, 3, 64, 64)
+    assert res["baseline_context_mean"]["mae"] == pytest.approx(np.abs(mean - t).mean(), rel=1e-5)
     assert set(res) == {"frames", "horizon", "mae", "mse", "psnr", "ssim", "mae_last", "mse_last",
-                        "psnr_last", "ssim_last", "per_step", "baseline_copy_last", "clm_location_mae"}
+                        "psnr_last", "ssim_last", "per_step", "baseline_copy_last", "baseline_context_mean",
+                        "clm_location_mae"}
     # CLM outputs 0.5: its error is the mean distance of the true s from the middle.
     s = fc.s_true[np.isfinite(fc.s_true)]
     assert res["clm_location_mae"] == pytest.approx(np.abs(0.5 - s).mean(), rel=1e-5)

@@ -78,10 +78,10 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(text + "\n")
-    b = result["baseline_copy_last"]
-    print(f"{'':10s} {'model':>10s} {'copy-last':>10s}")
+    b, cm = result["baseline_copy_last"], result["baseline_context_mean"]
+    print(f"{'':10s} {'model':>10s} {'copy-last':>10s} {'ctx-mean':>10s}")
     for m in ("mae", "mse", "psnr", "ssim", "mae_last", "ssim_last"):
-        print(f"{m:10s} {result[m]:10.5f} {b[m]:10.5f}")
+        print(f"{m:10s} {result[m]:10.5f} {b[m]:10.5f} {cm[m]:10.5f}")
     print(f"clm_location_mae {result['clm_location_mae']}")
     if "interrupted" in result:
         print(f"interrupted: {result['interrupted']} (the figures above cover those only)")

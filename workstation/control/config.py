@@ -97,6 +97,9 @@ class ContactConfig:
 
     reference_frames: int = 5  # frames averaged into the no-contact reference at start
     top_fraction: float = 0.05  # score = mean of this largest fraction of |frame - reference| pixels
+    # frames averaged before the score: the mean of the last n frames against the reference (1:
+    # the frame alone). The camera's noise averages down, a stem's dent stays; lag (n - 1) / 2 frames.
+    score_frames: int = 1
     # Measured on the sim renderer through finger-edge's JPEG: ~0.006 untouched, 0.03 a few
     # frames (~0.02 N) after the touch, 0.1-0.14 pressed (docs/controller.md).
     on_score: float = 0.03  # score (images in [0, 1]) at or above which the stem touches
@@ -106,8 +109,8 @@ class ContactConfig:
     slip_rate_per_s: float = 1.0  # |ds/dt| above this is a slip instance (thesis metric II, gamma)
 
     def __post_init__(self) -> None:
-        if self.reference_frames < 1 or self.on_frames < 1 or self.off_frames < 1:
-            raise ValueError("reference_frames, on_frames and off_frames must be >= 1")
+        if self.reference_frames < 1 or self.on_frames < 1 or self.off_frames < 1 or self.score_frames < 1:
+            raise ValueError("reference_frames, score_frames, on_frames and off_frames must be >= 1")
         if not 0.0 < self.top_fraction <= 1.0:
             raise ValueError(f"top_fraction must be in (0, 1], got {self.top_fraction}")
         if not 0.0 <= self.off_score < self.on_score:

@@ -2,7 +2,9 @@
 
 The score of a frame is the mean of the largest ``top_fraction`` of its per-pixel
 |frame - reference| values (channel mean, images in [0, 1]): a stem presses a
-small part of the membrane, so a whole-image mean would drown it. The
+small part of the membrane, so a whole-image mean would drown it. With ``score_frames`` n > 1
+the frame is the mean of the last n frames (fewer at the start of a push), which averages the
+camera's noise down while a stem's dent stays. The
 no-contact reference is the mean of the first ``reference_frames`` frames (the
 finger is clear of the stem at start), and is refreshed between pushes while
 out of contact. The same reference is the CLM's input baseline.
@@ -10,6 +12,7 @@ out of contact. The same reference is the CLM's input baseline.
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -43,6 +46,7 @@ class ContactTracker:
     in_contact: bool = False
     had_contact: bool = False  # a contact happened in this push
     _collect: list[F32] = field(default_factory=list)
+    _recent: deque[F32] = field(default_factory=deque)  # the last score_frames frames
     _above: int = 0
     _below: int = 0
 
@@ -52,6 +56,7 @@ class ContactTracker:
         if not self.in_contact:
             self.reference = None
             self._collect.clear()
+            self._recent.clear()
 
     def update(self, image: F32) -> ContactUpdate:
         cfg = self.config
@@ -61,6 +66,11 @@ class ContactTracker:
                 self.reference = np.mean(np.stack(self._collect), axis=0).astype(np.float32)
                 self._collect.clear()
             return ContactUpdate(False, None, False, False, False)
+        if cfg.score_frames > 1:
+            self._recent.append(image)
+            while len(self._recent) > cfg.score_frames:
+                self._recent.popleft()
+            image = np.mean(np.stack(self._recent), axis=0).astype(np.float32)
         score = displacement_score(image, self.reference, cfg.top_fraction)
         first = lost = regained = False
         if not self.in_contact:

@@ -76,6 +76,7 @@ def evaluate(model_dir: Path, data: Path, stride: int = 1, batch_size: int = 16,
     if len(ds) == 0:
         raise ValueError(f"{data}: no window of {cfg.window} frames (episodes too short?)")
     model_acc, base_acc = _Accumulator(cfg.horizon), _Accumulator(cfg.horizon)
+    mean_acc = _Accumulator(cfg.horizon)
     loader = windows_loader(ds, batch_size, shuffle=False, seed=0)
     if progress:
         from tqdm import tqdm
@@ -92,6 +93,9 @@ def evaluate(model_dir: Path, data: Path, stride: int = 1, batch_size: int = 16,
                 model_acc.add(pred_np, target)
                 last = np.repeat(frames[:, c - 1:c].numpy(), cfg.horizon, axis=1)
                 base_acc.add(last, target)
+                # the context's mean on the 8-bit grid: what averaging the camera's noise alone gives
+                mean = np.round(frames[:, :c].numpy().mean(axis=1, keepdims=True) * 255.0) / 255.0
+                mean_acc.add(np.repeat(mean, cfg.horizon, axis=1), target)
                 done += len(frames)
     except KeyboardInterrupt:  # Ctrl-C: the windows scored so far are the result, marked so
         if not done:
@@ -102,6 +106,7 @@ def evaluate(model_dir: Path, data: Path, stride: int = 1, batch_size: int = 16,
         result["interrupted"] = f"Ctrl-C after {done} of {len(ds)} windows"
     result.update(model_acc.summary())
     result["baseline_copy_last"] = base_acc.summary()
+    result["baseline_context_mean"] = mean_acc.summary()
     clm_mae: float | None = None
     if (model_dir / CLM_FILE).exists():
         clm = load_clm(model_dir).to(dev).eval()
