@@ -198,3 +198,22 @@ def test_the_device_predictor_matches_eager_and_batches(bundle: ModelBundle) -> 
         np.testing.assert_allclose(device.predict(f, p), want.pred, atol=1e-5)
     server = BatchedPredictor(device, window_s=0.0)
     np.testing.assert_allclose(server.client().drift(windows[0][0], windows[0][2]), drifts[0], atol=1e-6)
+
+
+def test_a_denoise_tfm_batches_as_its_single_call(tmp_path: Path) -> None:
+    """The denoise stage's rollout graphs take one more input (the context mean): the batched
+    graph gets each window's own, and gives what the single call gives."""
+    torch.manual_seed(4)
+    tcfg = TFMConfig(context=C, horizon=H, image_size=SIZE, enc_channels=(16, 32), dec_channels=16,
+                     output="denoise")
+    b = random_bundle(seed=6, tfm_config=tcfg, clm_config=CLMConfig(image_size=SIZE))
+    with torch.no_grad():
+        torch.nn.init.normal_(b.tfm.warp.weight, std=0.05)
+    p = make_predictor(b, "onnxruntime", threads=1, cache_dir=tmp_path)
+    assert isinstance(p, ExportedPredictor)
+    windows = _windows(3, 2)
+    steps = p.step_batch(windows, [p.sibling() for _ in windows])
+    for i, (f, q, r) in enumerate(windows):
+        one = p.sibling().step(f, q, r)
+        assert np.mean(np.abs(steps[i].pred - one.pred) > 1e-4) < 1e-3  # the 8-bit grid's edges
+        np.testing.assert_allclose(steps[i].s_pred, one.s_pred, atol=1e-3)

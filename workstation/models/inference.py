@@ -796,8 +796,8 @@ class ExportedPredictor:
             ps.append(p)
             refs.append(_check_images(self.bundle, reference, "reference", batched=False))
             encs.append(owner._encodings(f))
-        bases = [np.concatenate(_base(self.bundle.tfm_config, f)) for f in fs] \
-            if takes_base(self.bundle.tfm_config) else []
+        bases = [_base(self.bundle.tfm_config, f)[0][0] for f in fs] \
+            if takes_base(self.bundle.tfm_config) else []  # each (3, H, W)
         z_last, pred, s = self._engine("step_batch").run(
             [np.stack(encs), np.stack([f[-1] for f in fs]), np.stack(ps), np.stack(refs),
              *([np.stack(bases)] if bases else [])])
