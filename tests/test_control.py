@@ -232,6 +232,35 @@ def run_loop(kind: str, s_seq: list[float | None], oracle: bool = True,
     return results, requests
 
 
+def test_clm_frames_reads_s_t_off_the_mean_of_the_last_frames() -> None:
+    """``[controller] clm_frames = 3``: s_t is the locator's reading of the mean of the last 3
+    frames, not of the frame alone; more frames than the model's context are refused."""
+    push = PushSpec(trajectory="linear", distance_m=0.1, duration_s=2.0, direction=1)
+    period_ns = 16_666_667
+    images = [stem_image(None)] * 4 + [stem_image(s) for s in (0.3, 0.5, 0.7, 0.7, 0.9)]
+    loops = {n: ControlLoop(ControllerConfig(kind="pd", clm_frames=n, **TIME),
+                            ContactConfig(reference_frames=3), locator=CentroidLocator()) for n in (1, 3)}
+    got: dict[int, list[float | None]] = {1: [], 3: []}
+    for k, image in enumerate(images):
+        t = k * period_ns
+        for n, loop in loops.items():
+            frame = FrameInput(seq=k, capture_ns=t, image=image, pose6=np.zeros(6),
+                               orientation_xyzw=np.array([0.0, 0.0, 0.0, 1.0]),
+                               state=state_at(t, 0.0, push, k * period_ns * 1e-9))
+            got[n].append(loop.step(frame, now_ns=t + 1_000_000).s_t)
+    reference = np.mean(np.stack(images[:3]), axis=0)
+    loc = CentroidLocator()
+    for k in range(6, len(images)):
+        alone = float(loc.locate(images[k][None], reference)[0])
+        mean = float(loc.locate(np.mean(np.stack(images[k - 2:k + 1]), axis=0)[None], reference)[0])
+        assert got[1][k] == pytest.approx(alone, abs=1e-6)
+        assert got[3][k] == pytest.approx(mean, abs=1e-6) and abs(mean - alone) > 0.01
+    with pytest.raises(ValueError, match="clm_frames"):
+        ControlLoop(ControllerConfig(kind="pd", clm_frames=6), locator=CentroidLocator())
+    with pytest.raises(ValueError, match="clm_frames"):
+        ControllerConfig(clm_frames=0)
+
+
 def test_loop_first_contact_sets_s_ref_and_reports_loss() -> None:
     s_seq: list[float | None] = [None] * 5 + [38 / 63] * 10 + [None] * 5
     results, _ = run_loop("pd", s_seq)

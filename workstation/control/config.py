@@ -56,6 +56,9 @@ class ControllerConfig:
     valid_frames: float = 3.0  # a command stays valid this many frame periods
     max_frame_age_ms: float = 100.0  # an older frame is never acted on (command lapses)
     max_derivative_dt_s: float = 0.2  # longer gaps between frames: derivative term off
+    # s_t is the CLM's reading of the mean of the last n frames (1: the frame alone; at most the
+    # TFM's context): the camera's noise averages down, for a lag of (n - 1) / 2 frames
+    clm_frames: int = 1
 
     def __post_init__(self) -> None:
         if self.kind not in CONTROLLERS:
@@ -75,6 +78,8 @@ class ControllerConfig:
                      "max_derivative_dt_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not isinstance(self.clm_frames, int) or self.clm_frames < 1:
+            raise ValueError(f"clm_frames must be an integer >= 1, got {self.clm_frames!r}")
         if self.stem_shift_sign not in (-1, 0, 1):
             raise ValueError(f"stem_shift_sign must be -1, 0 or 1, got {self.stem_shift_sign}")
 

@@ -157,6 +157,9 @@ class ControlLoop:
         self.controller = make_controller(self.controller_config)
         self.contact = ContactTracker(self.contact_config)
         self._history = deque(maxlen=self.loop_config.context)
+        if self.controller_config.clm_frames > self.loop_config.context:
+            raise ValueError(f"[controller] clm_frames ({self.controller_config.clm_frames}) must be at "
+                             f"most the model's context ({self.loop_config.context})")
         self._periods = deque(maxlen=30)
         if self.controller.needs_prediction and self.s_hat_predictor is None:
             raise ValueError("the d-FPC controller needs an s_hat predictor (TFM + CLM or an oracle)")
@@ -200,8 +203,11 @@ class ControlLoop:
             events.append(Event("no-contact reference captured"))
         s_t: float | None = None
         if self.locator is not None and reference is not None:
+            n = self.controller_config.clm_frames
+            image = frame.image if n == 1 else \
+                np.mean(np.stack([img for img, _, _ in list(self._history)[-n:]]), axis=0).astype(np.float32)
             s_t = float(np.clip(np.asarray(
-                self.locator.locate(frame.image[None], reference), float)[0], 0.0, 1.0))
+                self.locator.locate(image[None], reference), float)[0], 0.0, 1.0))
         t_s = frame.capture_ns * 1e-9
         self._contact_events(update, s_t, t_s, events)
         s_hat: F64 | None = None
