@@ -199,3 +199,22 @@ def test_a_comparison_with_no_common_scene_is_null_in_the_json(tmp_path: Path) -
     path = tmp_path / "x.json"
     write_json(path, {"slip_diff": mean, "n": n})
     assert json.loads(path.read_text()) == {"slip_diff": None, "n": 0}  # strict JSON: no NaN
+
+
+def test_trials_render_what_the_model_was_trained_on() -> None:
+    """A study that runs trials with no plant of its own (studies/gain_sweep.py) must show the
+    model the renderer it was trained on (meta.sim_renderer), not the shipped model's; a plant
+    whose [sim] table names a renderer keeps it. (The gain sweep once tuned a membrane model on
+    the analytic renderer's frames.)"""
+    from types import SimpleNamespace
+
+    from workstation.experiment.plant import Plant, model_plant
+
+    def models(meta: dict[str, str]) -> SimpleNamespace:
+        return SimpleNamespace(predictor=SimpleNamespace(bundle=SimpleNamespace(meta=meta)))
+
+    assert dict(model_plant(Plant(), models({})).sim)["renderer"] == "membrane"
+    assert dict(model_plant(Plant(), models({"sim_renderer": "analytic-v1"})).sim)["renderer"] == "analytic-v1"
+    named = Plant(sim=(("renderer", "membrane"),))
+    assert model_plant(named, models({"sim_renderer": "analytic-v1"})) is named
+    assert model_plant(Plant(), None) == Plant()  # no model folder: the defaults

@@ -216,21 +216,14 @@ def _plants(args: argparse.Namespace) -> tuple[dict[str, Any], list[str]]:
 
 
 def _model_renderer(plants: dict[str, Any], models: Any) -> dict[str, Any]:
-    """Trials render what the model was trained on (its manifest's meta.sim_renderer), unless the
-    [sim] table or a sweep says which renderer; a model shown another renderer's frames detects
-    no contact at all."""
-    from workstation.sim.cameras import model_renderer
+    """Trials render what the model was trained on, unless the [sim] table or a sweep says which
+    renderer (workstation/experiment/plant.py: model_plant)."""
+    from workstation.experiment.plant import model_plant
 
-    bundle = getattr(getattr(models, "predictor", None), "bundle", None)
-    if bundle is None:
-        return plants
-    trained = model_renderer(bundle.meta)
-    out = {}
-    for key, plant in plants.items():
-        if "renderer" not in dict(plant.sim):
-            plant = plant.with_value("sim", "renderer", trained, plant.label)
-        out[key] = plant
-    log.info("trials render with the %s renderer (the model's unless [sim] renderer is set)", trained)
+    out = {key: model_plant(plant, models) for key, plant in plants.items()}
+    rendered = sorted({dict(p.sim).get("renderer", "the default") for p in out.values()})
+    log.info("trials render with the %s renderer (the model's unless [sim] renderer is set)",
+             ", ".join(str(r) for r in rendered))
     return out
 
 

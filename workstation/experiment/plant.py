@@ -137,3 +137,16 @@ def sweep_plants(base: Plant, specs: list[str]) -> list[Plant]:
     if len(set(labels)) != len(labels):
         raise ConfigError(f"--sweep: a value is swept twice ({', '.join(labels)})")
     return plants
+
+
+def model_plant(plant: Plant, models: Any) -> Plant:
+    """``plant`` rendering what the stack's model was trained on (its manifest's
+    ``meta.sim_renderer``), unless its ``[sim]`` table already says which renderer: a model shown
+    another renderer's frames detects no contact at all. ``models`` without a bundle (no model
+    folder): ``plant`` as it is."""
+    from workstation.sim.cameras import model_renderer
+
+    bundle = getattr(getattr(models, "predictor", None), "bundle", None)
+    if bundle is None or "renderer" in dict(plant.sim):
+        return plant
+    return plant.with_value("sim", "renderer", model_renderer(bundle.meta), plant.label)

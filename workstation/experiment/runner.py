@@ -39,7 +39,7 @@ from workstation.control.stack import ControlStack, ControlStep, build_stack, th
 from workstation.experiment.config import ExperimentConfig
 from workstation.experiment.metrics import trial_metrics
 from workstation.experiment.oracle import OracleForwardModel
-from workstation.experiment.plant import Plant
+from workstation.experiment.plant import Plant, model_plant
 from workstation.experiment.results import TrialResult, TrialSpec, row_law
 from workstation.geometry import pose6
 from workstation.sim.lockstep import CameraImage, LockstepCore, Tick
@@ -84,14 +84,17 @@ def run_trial(spec: TrialSpec, cfg: ExperimentConfig, stack: ControlStack | None
               frame_hook: FrameHook | None = None, *, latency_ms: float | None = None,
               plant: Plant | None = None) -> TrialResult:
     """Run one push to the end in the lockstep sim and score it, with ``stack``'s controller
-    (workstation/control/stack.py; the defaults and no models when None), on ``plant`` (the
-    scene and renderer defaults when None), its command taking effect ``latency_ms`` of sim time
-    after the frame (the configured figure, ``cfg.latency_ms``, when None)."""
+    (workstation/control/stack.py; the defaults and no models when None), on ``plant`` (when
+    None: the scene and renderer defaults, rendering what the stack's model was trained on), its
+    command taking effect ``latency_ms`` of sim time after the frame (the configured figure,
+    ``cfg.latency_ms``, when None)."""
     from workstation.bridge.sim_backend import SimBackend
     from workstation.sim.world import SimWorld
 
     stack = stack or build_stack(None)
-    plant = plant or Plant()
+    # a study that gives no plant must still show a model the frames it knows (the shipped
+    # default renderer is the shipped model's, not necessarily this one's)
+    plant = plant or model_plant(Plant(), stack.models)
     world = SimWorld(plant.scene_config(spec.scene, spec.zone, spec.direction, spec.scene_seed),
                      timestep_s=cfg.timestep_s, renderer=plant.renderer_config())
     limits = Limits()
