@@ -214,7 +214,8 @@ def test_trials_render_what_the_model_was_trained_on() -> None:
         return SimpleNamespace(predictor=SimpleNamespace(bundle=SimpleNamespace(meta=meta)))
 
     assert dict(model_plant(Plant(), models({})).sim)["renderer"] == "membrane"
-    assert dict(model_plant(Plant(), models({"sim_renderer": "analytic-v1"})).sim)["renderer"] == "analytic-v1"
+    analytic = models({"sim_renderer": "analytic-v1"})
+    assert dict(model_plant(Plant(), analytic).sim)["renderer"] == "analytic-v1"
     named = Plant(sim=(("renderer", "membrane"),))
     assert model_plant(named, models({"sim_renderer": "analytic-v1"})) is named
     assert model_plant(Plant(), None) == Plant()  # no model folder: the defaults
