@@ -136,6 +136,27 @@ def test_a_stage_that_training_only_makes_worse_keeps_its_start(data: Path, tmp_
         assert float(tfm.warp.weight.abs().max()) == 0.0  # the saved model is the untouched start
 
 
+def test_a_denoise_stage_from_a_warp_folder_holds_its_image_channels_at_zero(data: Path,
+                                                                          tmp_path: Path) -> None:
+    """Fine-tuned from a warp model, the denoise stage keeps every weight but the skip conv's
+    image channels, which it holds at zero (they may have been trained in the warp model)."""
+    from workstation.learning.train import init_from_folder
+    from workstation.models.folder import save_model_folder
+    from workstation.models.scaling import PoseScaler
+    from workstation.models.tfm import TFM, TFMConfig
+
+    cfg = TFMConfig(enc_channels=(8, 16), dec_channels=8, output="warp")
+    warp = TFM(cfg)
+    with torch.no_grad():
+        torch.nn.init.normal_(warp.skip.weight, std=0.05)
+    save_model_folder(tmp_path / "warp", tfm=warp, scaler=PoseScaler((-1.0,) * 6, (1.0,) * 6))
+    den = TFM(TFMConfig(enc_channels=(8, 16), dec_channels=8, output="denoise"))
+    init_from_folder(den, tmp_path / "warp")
+    assert float(den.skip.weight.detach()[:, 3:].abs().max()) == 0.0
+    assert torch.equal(den.skip.weight[:, :3], warp.skip.weight[:, :3])
+    assert torch.equal(den.enc1.weight, warp.enc1.weight)
+
+
 def test_a_smaller_tfm_from_the_command_line_and_its_distance_from_another(
         data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """``train tfm --enc-channels/--dec-channels`` builds the smaller TFM option, and
