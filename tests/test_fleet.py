@@ -99,7 +99,10 @@ def lab(tmp_path: Path, zenoh_port: int) -> Iterator[tuple[ProcessSet, object, H
     conn = ("--listen", "tcp/127.0.0.1:0", "--connect", ep)
     children = ProcessSet()
     heard = Heard()
-    with open_session(ZenohSettings(listen=(ep,), connect=())) as session:
+    # The rendezvous is a router, as a lab's workstation runs one (tfm-workstation router): a
+    # late peer (status, below) sees every token through it at once, not only once gossip has
+    # connected it to each finger directly (which a loaded machine can take longer than its look).
+    with open_session(ZenohSettings(mode="router", listen=(ep,), connect=())) as session:
         subs = [Subscription(session, "tfm/finger/*/frame", heard.frame, TactileFrame),
                 Subscription(session, "tfm/robot/*/cmd", heard.command, YawCommand)]
         try:
