@@ -46,9 +46,12 @@ class ContactTracker:
     in_contact: bool = False
     had_contact: bool = False  # a contact happened in this push
     _collect: list[F32] = field(default_factory=list)
-    _recent: deque[F32] = field(default_factory=deque)  # the last score_frames frames
+    _recent: deque[F32] = field(init=False)  # the last score_frames frames
     _above: int = 0
     _below: int = 0
+
+    def __post_init__(self) -> None:
+        self._recent = deque(maxlen=self.config.score_frames)
 
     def new_push(self) -> None:
         """A new push starts: forget the contact history; refresh the reference if clear."""
@@ -68,8 +71,6 @@ class ContactTracker:
             return ContactUpdate(False, None, False, False, False)
         if cfg.score_frames > 1:
             self._recent.append(image)
-            while len(self._recent) > cfg.score_frames:
-                self._recent.popleft()
             image = np.mean(np.stack(self._recent), axis=0).astype(np.float32)
         score = displacement_score(image, self.reference, cfg.top_fraction)
         first = lost = regained = False

@@ -436,11 +436,14 @@ def _train_tfm(fc: FrameCache, data: Path, out: Path, cfg: TrainConfig, device: 
              "train_windows": min(len(pool), cfg.max_train_windows or len(pool)),
              "train_pool_windows": len(pool), "val_windows": len(val_ds),
              "init_from": {"folder": cfg.init_from, "digest": init_digest} if cfg.init_from else None}
+    def validate(label: str, progress: bool) -> float:
+        return _run_epoch(val_step, windows_loader(val_ds, cfg.batch_size, False, 0), False, model,
+                          None, cfg.clip_norm, progress, label)
+
     if start_epoch == 0 and tcfg.output != "thesis":
         # The start is a candidate too: the warp and denoise stages start as a baseline (copy-last,
         # the rounded context mean), and a run that only gets worse keeps it, as "best epoch 0".
-        val_start = _run_epoch(val_step, windows_loader(val_ds, cfg.batch_size, False, 0), False, model,
-                               None, cfg.clip_norm, False, "val 0")
+        val_start = validate("val 0", False)
         sizes["val_l1_at_start"] = val_start
         log.info("epoch 0 (the start): val L1 %.5f (copy-last %.5f)", val_start, val_copy_last)
         if math.isfinite(val_start):
@@ -457,8 +460,7 @@ def _train_tfm(fc: FrameCache, data: Path, out: Path, cfg: TrainConfig, device: 
         loader = windows_loader(train_ds, cfg.batch_size, shuffle=True, seed=cfg.seed * 1000 + epoch)
         train_loss = _run_epoch(step, loader, True, model, opt, cfg.clip_norm, cfg.progress, f"train {epoch}")
         t1 = time.monotonic()
-        val_loss = _run_epoch(val_step, windows_loader(val_ds, cfg.batch_size, False, 0), False, model,
-                              None, cfg.clip_norm, cfg.progress, f"val {epoch}")
+        val_loss = validate(f"val {epoch}", cfg.progress)
         t2 = time.monotonic()
         history.wall_s += t2 - t0
         history.epochs.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss,

@@ -796,11 +796,10 @@ class ExportedPredictor:
             ps.append(p)
             refs.append(_check_images(self.bundle, reference, "reference", batched=False))
             encs.append(owner._encodings(f))
-        bases = [_base(self.bundle.tfm_config, f)[0][0] for f in fs] \
-            if takes_base(self.bundle.tfm_config) else []  # each (3, H, W)
+        bases = [b for f in fs for b in _base(self.bundle.tfm_config, f)]  # each (1, 3, H, W)
         z_last, pred, s = self._engine("step_batch").run(
             [np.stack(encs), np.stack([f[-1] for f in fs]), np.stack(ps), np.stack(refs),
-             *([np.stack(bases)] if bases else [])])
+             *([np.concatenate(bases)] if bases else [])])
         out = []
         for i, owner in enumerate(owners):
             owner.cache.put(fs[i][-1], z_last[i:i + 1])
