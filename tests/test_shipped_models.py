@@ -68,14 +68,17 @@ def test_the_small_folder_is_the_defaults_clm_and_gains_with_a_smaller_tfm_and_n
 
 
 def test_the_small_folder_records_its_scores_against_the_full_tfm_and_copy_last() -> None:
-    """What docs/fleet.md reports, kept with the weights: scored once on evaluation seed 314383."""
+    """What docs/fleet.md reports, kept with the weights: scored once on the 16 episodes of
+    evaluation seed 314383. On the membrane plant neither TFM improved on its start, the rounded
+    mean of the context frames (docs/experiments.md), so the full TFM is no better than the
+    small one there, only never worse."""
     meta = load_model_folder(SMALL_TFM_DIR).meta
     scores = json.loads((SMALL_TFM_DIR / "eval.json").read_text())
     assert meta is not None and scores["windows"] == 574 and scores["horizon"] == 10
     assert meta["eval"]["s_abs_diff_vs_full"] == scores["s_abs_diff"] <= 0.01  # issue 21's bound
     mae = scores["mae_vs_recorded"]
     assert meta["eval"]["mae_vs_recorded"]["small"] == mae["option"] < mae["copy_last"]
-    assert mae["full"] < mae["option"]
+    assert mae["full"] <= mae["option"]
     assert meta["tfm"]["val_loss"] < meta["tfm"]["val_copy_last_l1"]  # what chose to score it
 
 
