@@ -64,8 +64,9 @@ def test_paired_differences_pair_by_scene_with_the_standard_error_of_the_differe
 def test_every_table_compares_pd_with_open_loop_and_d_fpc_with_every_other_row() -> None:
     rows = ["open-loop", "pd", "dfpc", "pd-rate", "dfpc-tfm", "dfpc-oracle"]
     assert comparisons(rows) == [("pd", "open-loop"), ("dfpc", "pd"), ("dfpc", "pd-rate"),
-                                 ("dfpc", "dfpc-tfm"), ("dfpc", "dfpc-oracle")]
+                                 ("dfpc", "dfpc-tfm"), ("dfpc", "dfpc-oracle"), ("dfpc-tfm", "pd")]
     assert comparisons(["open-loop", "pd"]) == [("pd", "open-loop")]
+    assert comparisons(["pd", "dfpc-tfm"]) == [("dfpc-tfm", "pd")]  # the chain's own run
 
 
 def test_gamma_sensitivity_rescores_the_same_trace_at_each_threshold() -> None:

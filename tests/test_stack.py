@@ -127,16 +127,21 @@ def test_run_with_no_config_uses_the_shipped_tuned_gains() -> None:
         assert getattr(stack.contact, key) == value, key
     assert stack.controller.pd_kp != ControllerConfig().pd_kp  # the tuned gains differ from the defaults
     assert loop.controller_config == stack.controller and loop.controller.name == "dfpc"
-    assert isinstance(stack.s_hat, DriftSHat) and stack.controller.dfpc_derivative == "horizon"
+    # The folder names its derivative ("time"); "auto" s_hat resolves to its drift head.
+    assert isinstance(stack.s_hat, DriftSHat)
+    assert stack.controller.dfpc_derivative == shipped["controller"]["dfpc_derivative"] == "time"
     # The same layering as `run --config`: the user's file over the folder's.
     assert load_control_config(None, "dfpc", base=DEFAULT_MODEL_DIR / "controller.toml")[0] == \
-        replace_kind(stack.controller)
+        as_written(stack.controller, shipped["controller"])
 
 
-def replace_kind(resolved: ControllerConfig) -> ControllerConfig:
+def as_written(resolved: ControllerConfig, table: dict[str, object]) -> ControllerConfig:
+    """The resolved config with the s_hat source and derivative as the folder's file writes them
+    ("auto" until a model folder resolves it)."""
     from dataclasses import replace
 
-    return replace(resolved, dfpc_s_hat="auto", dfpc_derivative="auto")
+    return replace(resolved, dfpc_s_hat=str(table.get("dfpc_s_hat", "auto")),
+                   dfpc_derivative=str(table.get("dfpc_derivative", "auto")))
 
 
 def test_a_missing_folder_is_model_missing(tmp_path: Path) -> None:

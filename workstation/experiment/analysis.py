@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from workstation.experiment.metrics import standard_error, trial_metrics
-from workstation.experiment.results import CONTROLLERS, TrialResult
+from workstation.experiment.results import CONTROLLERS, THESIS_CHAIN, TrialResult
 
 GAMMAS = (0.05, 0.1, 0.2, 0.3)  # /s; 0.1 is the project's gamma (metrics.GAMMA_PER_S)
 Metric = Callable[[TrialResult], float]
@@ -47,8 +47,9 @@ def present(results: Iterable[TrialResult]) -> list[str]:
 
 
 def comparisons(controllers: Sequence[str]) -> list[tuple[str, str]]:
-    """The pairs every table shows: PD against open loop, d-FPC against PD, and d-FPC against
-    every other row (its ablations, the thesis's chain, the oracle)."""
+    """The pairs every table shows: PD against open loop, d-FPC against PD, d-FPC against
+    every other row (its ablations, the thesis's chain, the oracle), and the thesis's chain
+    against PD (the chain may run on its own folder, in a run of its own beside PD)."""
     out = []
     if "pd" in controllers and "open-loop" in controllers:
         out.append(("pd", "open-loop"))
@@ -56,6 +57,8 @@ def comparisons(controllers: Sequence[str]) -> list[tuple[str, str]]:
         out += [("dfpc", c) for c in controllers if c not in ("dfpc", "open-loop")]
         if "pd" not in controllers and "open-loop" in controllers:
             out.append(("dfpc", "open-loop"))
+    if THESIS_CHAIN in controllers and "pd" in controllers:
+        out.append((THESIS_CHAIN, "pd"))
     return out
 
 

@@ -17,8 +17,8 @@ Two output stages. ``output="thesis"`` is the thesis's (above), the first stage 
 training recipe (docs/learning.md). The thesis's tanh cannot pass the current frame
 through (the dark membrane sits near -1 in [-1, 1], where tanh is flat), so on sim data,
 whose frames change little from one to the next, a thesis-output model must redraw the
-whole image every step and loses to copying the last frame. ``output="warp"`` (the shipped
-model's, and the default) gives the *change* to the current frame and adds what a linear
+whole image every step and loses to copying the last frame. ``output="warp"`` (the default,
+and the analytic plant's shipped model's) gives the *change* to the current frame and adds what a linear
 conv cannot do, move the markers: a head on the decoder's 64 features (conv 64->8 5x5,
 upsampled x2) gives, per pixel, a weight for each of the 8 neighbours, and x_{t+1} =
 clip(x_t + sum_k w_k (x_t shifted by k - x_t) + skip(decoded, x_t), -1, 1): a local,

@@ -89,7 +89,7 @@ def shipped_renderer() -> str:
 
     It is the default everywhere a frame is rendered, so that the model a newcomer runs sees the
     images it knows: a model shown frames of another renderer detects no contact at all. The
-    membrane renderer is the default once the shipped model is trained on it."""
+    shipped folders are trained on the membrane renderer."""
     try:
         return folder_renderer(DEFAULT_MODEL_DIR)
     except ValueError as exc:  # an edited manifest must not stop every command at import
