@@ -79,9 +79,11 @@ def test_one_trial_per_controller_runs_to_the_end(tmp_path: Path, tiny_model: Pa
     cfg = ExperimentConfig()
     assert [r["comp_ms_mean"] for r in rows] == [cfg.latency_ms(c) for c in rows_asked]
     assert rows[0]["action_integral_mean"] == 0.0  # open loop never corrects
-    # One paired comparison per row beside open loop and d-FPC, each on the one scene.
+    # One paired comparison per row beside open loop and d-FPC, and the thesis chain against PD,
+    # each on the one scene.
     assert [(p["a"], p["b"], p["n"]) for p in data["paired"]] == [
-        ("pd", "open-loop", 1), *(("dfpc", c, 1) for c in rows_asked if c not in ("open-loop", "dfpc"))]
+        ("pd", "open-loop", 1), *(("dfpc", c, 1) for c in rows_asked if c not in ("open-loop", "dfpc")),
+        ("dfpc-tfm", "pd", 1)]
     assert {g["gamma"] for g in data["gamma"]} == {0.05, 0.1, 0.2, 0.3}
     timings = json.loads((tmp_path / "exp.timings.json").read_text())["measured_compute_ms"]
     assert set(timings) == set(rows_asked)
