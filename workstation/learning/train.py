@@ -263,8 +263,7 @@ def init_from_folder(tfm: TFM, folder: Path) -> str:
     if src.config.output == "thesis" and mine.output != "thesis":
         zero_conv(tfm.skip)  # a change of zero: the new output stage starts as "copy last"
     if mine.output == "denoise":
-        with torch.no_grad():  # its skip conv's image channels are held at zero (models/tfm.py)
-            tfm.skip.weight[:, tfm.skip.weight.shape[1] // 2:] = 0.0
+        tfm.zero_skip_image_channels()  # held at zero from here on (models/tfm.py)
     return digest
 
 

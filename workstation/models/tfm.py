@@ -130,10 +130,15 @@ def zero_conv(conv: nn.Conv2d) -> None:
 LSTMState = tuple[Tensor, Tensor]  # (h, c), each (B, hidden, S, S)
 
 
+def _image_channels(t: Tensor) -> Tensor:
+    """The skip conv's image input channels (the second half of (decoded, x_t)), as a view."""
+    return t[:, t.shape[1] // 2:]
+
+
 def _without_image_channels(grad: Tensor) -> Tensor:
-    """The skip conv's gradient with its image input channels (the second half) zeroed."""
+    """The skip conv's gradient with its image input channels zeroed."""
     grad = grad.clone()
-    grad[:, grad.shape[1] // 2:] = 0
+    _image_channels(grad).zero_()
     return grad
 
 
@@ -187,6 +192,12 @@ class TFM(nn.Module):
             # rescale it, and each of Adam's steps on those 75 weights per channel changes every
             # pixel by more than the frame's contact change there is to win (docs/models.md).
             self.skip.weight.register_hook(_without_image_channels)
+
+    def zero_skip_image_channels(self) -> None:
+        """Set the skip conv's image channels to zero, the ``denoise`` stage's invariant (after
+        weights from elsewhere were loaded into it; its gradient hook keeps them there)."""
+        with torch.no_grad():
+            _image_channels(self.skip.weight).zero_()
 
     # The three stages are public so that the fast path (workstation/models/inference.py) can
     # compose them differently (e.g. reuse encodings) while computing the same function.
