@@ -67,6 +67,19 @@ def test_the_small_folder_is_the_defaults_clm_and_gains_with_a_smaller_tfm_and_n
     assert stacks[DEFAULT_MODEL_DIR].controller.dfpc_s_hat == "drift"
 
 
+def test_the_shipped_drift_head_was_trained_on_rig_labels_only() -> None:
+    """Issue 19: the shipped drift head was trained on the sim's true stem locations. The record
+    ``train drift`` writes into the manifest says what its labels were and which windows it saw:
+    the CLM's readings of the pushes and the calibration set's rig labels, never the truth; and
+    every shipped folder is the membrane plant's."""
+    meta = load_model_folder(DEFAULT_MODEL_DIR).meta
+    assert meta is not None and meta["drift"]["labels"] == "clm"
+    assert all("(clm)" in name or "(rig labels)" in name for name in meta["drift"]["windows"])
+    for folder in SHIPPED_MODELS.values():
+        folder_meta = load_model_folder(folder).meta
+        assert folder_meta is not None and folder_meta["sim_renderer"] == "membrane"
+
+
 def test_the_small_folder_records_its_scores_against_the_full_tfm_and_copy_last() -> None:
     """What docs/fleet.md reports, kept with the weights: scored once on the 16 episodes of
     evaluation seed 314383. On the membrane plant neither TFM improved on its start, the rounded
