@@ -28,13 +28,16 @@ def test_the_committed_registry_holds_the_seeds_issue_19_asks_for() -> None:
     # No evaluation seed is one the project used before (the tuning seed, the retired ones, the
     # small seeds of the docs' examples and the recordings).
     assert not set(evaluation) & ({101, 2026, 424242} | set(range(100)))
+    assert {859296, 567816} <= set(evaluation)
     assert seed_status(evaluation[0]) == "evaluation" and seed_status(7) == "unregistered"
     assert seed_status(2026) == "retired" and seed_status(101) == "tuning"
 
 
 def test_tables_say_what_their_seed_is() -> None:
-    closed_loop = load_registry().seeds("evaluation", "closed-loop")[0]
-    assert "registered evaluation seed (closed-loop, written 2026-12-17)" in status_note(closed_loop)
+    # the second design's seeds carry their own date, the first design's the file's
+    assert load_registry().seeds("evaluation", "closed-loop") == (859296, 553472)
+    assert "registered evaluation seed (closed-loop, written 2026-12-18)" in status_note(859296)
+    assert "registered evaluation seed (closed-loop, written 2026-12-17)" in status_note(553472)
     assert "NOT a registered evaluation seed" in status_note(7)
     assert "RETIRED" in status_note(2026) and "TUNING" in status_note(101)
 
@@ -71,6 +74,9 @@ def test_a_malformed_registry_is_a_clear_error(tmp_path: Path) -> None:
         load_registry(bad)
     bad.write_text('[[tuning]]\nseed = 101\n')
     with pytest.raises(ConfigError, match="written must be the date"):
+        load_registry(bad)
+    bad.write_text('written = "2026-12-17"\n[[evaluation]]\nseed = 8\nwritten = "yesterday"\npurpose = "x"\n')
+    with pytest.raises(ConfigError, match="seed 8's written must be the date"):
         load_registry(bad)
     bad.write_text('written = "2026-12-17"\n[[evaluation]]\nseed = 9\n')
     with pytest.raises(ConfigError, match="evaluation seed 9 has no purpose"):

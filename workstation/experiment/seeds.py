@@ -24,6 +24,7 @@ class SeedEntry:
     status: str  # evaluation | tuning | retired
     purpose: str  # evaluation: closed-loop | robustness | episodes; else ""
     note: str  # what it is used for, or why it was retired
+    written: datetime.date | None = None  # the entry's own date (None: the file's ``written``)
 
 
 @dataclass(frozen=True)
@@ -57,8 +58,17 @@ def _entries(data: dict[str, Any], status: str, where: str) -> list[SeedEntry]:
         if status == "evaluation" and not purpose:
             raise ConfigError(f"{where}: evaluation seed {seed} has no purpose")
         note = str(item.get("use", item.get("why", "")))
-        out.append(SeedEntry(seed, status, purpose, note))
+        out.append(SeedEntry(seed, status, purpose, note, _date(item.get("written"), where, f"seed {seed}'s written")
+                             if "written" in item else None))
     return out
+
+
+def _date(value: Any, where: str, name: str) -> datetime.date:
+    try:
+        return value if isinstance(value, datetime.date) else datetime.date.fromisoformat(str(value))
+    except ValueError:
+        raise ConfigError(f"{where}: {name} must be the date the seeds were written, "
+                          f"got {value!r}") from None
 
 
 def load_registry(path: Path | None = None) -> SeedRegistry:
@@ -66,12 +76,7 @@ def load_registry(path: Path | None = None) -> SeedRegistry:
     a missing date)."""
     where = str(path or SEEDS_FILE)
     data = load_toml(path or SEEDS_FILE)
-    written = data.get("written")
-    try:
-        date = written if isinstance(written, datetime.date) else datetime.date.fromisoformat(str(written))
-    except ValueError:
-        raise ConfigError(f"{where}: written must be the date the seeds were written, "
-                          f"got {written!r}") from None
+    date = _date(data.get("written"), where, "written")
     entries = [e for status in ("evaluation", "tuning", "retired") for e in _entries(data, status, where)]
     seen: set[int] = set()
     for e in entries:
@@ -93,7 +98,7 @@ def status_note(seed: int, registry: SeedRegistry | None = None) -> str:
         return (f"Seed {seed} is NOT a registered evaluation seed (workstation/experiment/seeds.toml): "
                 "exploratory numbers, not results.")
     if e.status == "evaluation":
-        return f"Seed {seed}: registered evaluation seed ({e.purpose}, written {reg.written.isoformat()})."
+        return f"Seed {seed}: registered evaluation seed ({e.purpose}, written {(e.written or reg.written).isoformat()})."
     if e.status == "tuning":
         return f"Seed {seed} is the TUNING seed: gains were chosen on it; not results."
     return f"Seed {seed} is RETIRED from evaluation ({e.note}): not results."
