@@ -16,7 +16,8 @@ without the sim's truth):
   image sizes than the models' 64 x 64 (the centre square resized, or ``full``: not resized),
   decoded from the recorded JPEGs, to see whether a finer image would lift the signal above
   the noise; with ``--score-frames``, each push through the controller's own contact tracker at
-  ``[contact] score_frames`` = N (the score on the mean of the last N frames).
+  ``[contact] score_frames`` = N (the score on the mean of the last N frames), on the image
+  ``--image-size`` (``[contact] image_size``) with the map smoothed by ``--blur-px``.
 
 docs/experiments.md, "The membrane plant, a first look", reports its output.
 """
@@ -101,31 +102,56 @@ def push_scores(folder: Path, top_fraction: float, episodes: int, first: int = 5
     return out
 
 
+def _decoded_pushes(folder: Path, episodes: int, size: int) -> Any:
+    """Each recorded push's frames as (zone, [(model image, score image)]), the score image the
+    camera's centre square at ``size`` (to_model_image, as ControlStep.decode makes it)."""
+    from protocol.images import frame_image
+    from protocol.messages import TactileFrame
+    from workstation.data.dataset import _decoded
+    from workstation.data.episode import list_episodes, read_episode
+    from workstation.models.preprocess import to_model_image
+
+    for path in list_episodes(folder)[:episodes]:
+        episode = read_episode(path)
+        frames, _ = _decoded(episode.frames, TactileFrame)
+        bgrs = [frame_image(f) for f in sorted(frames, key=lambda f: f.capture_wall_ns)]
+        yield (episode.meta.get("zone", "?"),
+               [(to_model_image(b), to_model_image(b, size)) for b in bgrs])
+
+
 def tracker_scores(folder: Path, top_fraction: float, score_frames: int, episodes: int,
-                   noise_frames: int = 10) -> dict[str, Any]:
+                   noise_frames: int = 10, image_size: int = 64, blur_px: float = 0.0) -> dict[str, Any]:
     """Each push's frames through the controller's own ``ContactTracker`` (its reference: the mean
-    of the first 5 frames; its score on the mean of the last ``score_frames``): the noise floor
-    (the first ``noise_frames`` scores once ``score_frames`` frames are in, before any stem
-    can touch), and each push's highest score, over all pushes and per planned zone."""
+    of the first 5 frames; its score on the mean of the last ``score_frames``, at ``[contact]
+    image_size`` and ``blur_px``): the noise floor (the first ``noise_frames`` scores once
+    ``score_frames`` frames are in, before any stem can touch), and each push's highest score,
+    over all pushes and per planned zone. At 64 x 64 the dataset cache's images; at any other
+    size the recorded JPEGs decoded."""
     from workstation.control.config import ContactConfig
     from workstation.control.contact import ContactTracker
 
-    cache = _cache(folder)
-    chosen = cache.episodes[:episodes]
     cfg = ContactConfig(reference_frames=5, top_fraction=top_fraction, score_frames=score_frames,
+                        image_size=image_size, blur_px=blur_px,
                         on_score=1e9, off_score=0.0)  # scores only: contact never declared
+    if image_size == 64:
+        cache = _cache(folder)
+        pushes: Any = ((e.meta.get("zone", "?"),
+                        [(_image(cache.frames, i), None) for i in range(e.start, e.start + e.count)])
+                       for e in cache.episodes[:episodes])
+    else:
+        pushes = _decoded_pushes(folder, episodes, image_size)
     noise: list[float] = []
     peaks: dict[str, list[float]] = {}
-    for e in chosen:
+    for zone, frames in pushes:
         tracker = ContactTracker(cfg)
-        scores = [u.score for u in (tracker.update(_image(cache.frames, i))
-                                    for i in range(e.start, e.start + e.count)) if u.score is not None]
+        scores = [u.score for u in (tracker.update(im, sim) for im, sim in frames) if u.score is not None]
         noise += scores[score_frames - 1:score_frames - 1 + noise_frames]
-        peaks.setdefault(str(e.meta.get("zone", "?")), []).append(max(scores))
+        peaks.setdefault(str(zone), []).append(max(scores))
     floor = float(np.percentile(noise, 99))
     out: dict[str, Any] = {"score_frames": score_frames, "top_fraction": top_fraction,
-                           "pushes": len(chosen), "noise_p99": floor, "noise_max": float(np.max(noise)),
-                           "by_zone": {}}
+                           "image_size": image_size, "blur_px": blur_px,
+                           "pushes": sum(len(v) for v in peaks.values()), "noise_p99": floor,
+                           "noise_max": float(np.max(noise)), "by_zone": {}}
     for zone, values in sorted(peaks.items()):
         q10, q50, q90 = np.percentile(values, [10, 50, 90])
         out["by_zone"][zone] = {"pushes": len(values), "peak_p10": float(q10), "peak_p50": float(q50),
@@ -189,6 +215,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--score-frames", type=str, default=None, metavar="N,N",
                    help="--pushes: also run each push through the controller's contact tracker "
                         "with [contact] score_frames = N (the mean of the last N frames)")
+    p.add_argument("--image-size", type=int, default=64, metavar="N",
+                   help="--score-frames: the score's image, as [contact] image_size (default 64)")
+    p.add_argument("--blur-px", type=float, default=0.0, metavar="SIGMA",
+                   help="--score-frames: the score map's Gaussian sigma, as [contact] blur_px (default 0)")
     p.add_argument("--json", type=Path, help="also write the result here")
     args = p.parse_args(argv)
     if args.score_frames is not None:
@@ -226,7 +256,8 @@ def _scores(args: argparse.Namespace) -> dict[str, Any]:
     if args.pushes is not None:
         result["pushes"] = push_scores(args.pushes, args.top_fraction, args.episodes)
         if args.score_frames is not None:
-            result["tracker"] = [tracker_scores(args.pushes, args.top_fraction, n, args.episodes)
+            result["tracker"] = [tracker_scores(args.pushes, args.top_fraction, n, args.episodes,
+                                                image_size=args.image_size, blur_px=args.blur_px)
                                  for n in args.score_frames]
         if args.sizes is not None:
             result["pushes_by_size"] = [push_scores_at(args.pushes, size, args.top_fraction,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -342,3 +343,50 @@ def test_model_s_hat_runs_the_tfm_then_the_clm() -> None:
     frames = predictor.predict(request.frames, bundle.scaler.transform(request.poses))
     np.testing.assert_allclose(out.frames, frames, atol=1e-6)
     np.testing.assert_allclose(out.s_hat, predictor.locate(frames, request.reference), atol=1e-6)
+
+
+def test_a_press_near_the_tip_stands_out_on_the_shipped_contact_image_and_not_on_the_models() -> None:
+    """Near the tip the markers are small: at the models' 64 x 64 a light press there lifts the
+    score little above the camera's noise; the shipped contact score (a finer image, the map
+    smoothed) lifts it far above, over the shipped on_score, with the noise under off_score (a
+    0.2 N press at s = 0.8: 2.2x the noise at 64 x 64, 9.6x on the contact image)."""
+    from workstation.control.stack import folder_gains
+    from workstation.geometry import FINGER_LENGTH_M
+    from workstation.models import DEFAULT_MODEL_DIR
+    from workstation.models.preprocess import to_model_image
+    from workstation.sim.renderer import MembraneContact, TactileRenderer, membrane_radius_m
+
+    _, shipped = load_control_config(None, base=folder_gains(DEFAULT_MODEL_DIR))
+    assert shipped.image_size > 64 and shipped.blur_px > 0
+    r = TactileRenderer(seed=11)
+    s = 0.8  # zone 1's far end
+    press = MembraneContact(point_F=np.array([s * FINGER_LENGTH_M, float(membrane_radius_m(s)), 0.0]),
+                            normal_force_n=0.2, shear_F=np.zeros(3))
+    bgr_free = [r.render((), frame_index=13 * k) for k in range(5 + 12)]
+    bgr_pressed = [r.render((press,), frame_index=13 * k) for k in range(40, 52)]
+    models64 = ContactConfig(reference_frames=5, score_frames=3, top_fraction=0.02, on_score=0.5,
+                             off_score=0.4)
+    contact = replace(shipped, reference_frames=5, on_score=0.5, off_score=0.4)  # scores only
+    ratio, floors = {}, {}
+    for name, cfg in (("models", models64), ("contact", contact)):
+        tracker = ContactTracker(cfg)
+        scores = [tracker.update(to_model_image(b), to_model_image(b, cfg.image_size)).score
+                  for b in bgr_free + bgr_pressed]
+        noise, dent = max(scores[5 + 3:17]), min(scores[17 + 3:])
+        ratio[name], floors[name] = dent / noise, (noise, dent)
+    assert ratio["contact"] > 2.0 * ratio["models"], (ratio, floors)
+    noise, dent = floors["contact"]
+    assert noise < shipped.off_score < shipped.on_score < dent, (floors, shipped)
+
+
+def test_contact_image_settings_are_checked() -> None:
+    with pytest.raises(ValueError, match="image_size"):
+        ContactConfig(image_size=8)
+    with pytest.raises(ValueError, match="blur_px"):
+        ContactConfig(blur_px=-1.0)
+    tracker = ContactTracker(ContactConfig(reference_frames=1, image_size=128))
+    tracker.update(np.zeros((3, 64, 64), np.float32), np.zeros((3, 128, 128), np.float32))
+    assert tracker.reference is not None and tracker.reference.shape == (3, 64, 64)
+    assert tracker.score_reference is not None and tracker.score_reference.shape == (3, 128, 128)
+    with pytest.raises(ValueError, match="score image"):
+        tracker.update(np.zeros((3, 64, 64), np.float32), np.zeros((3, 64, 64), np.float32))

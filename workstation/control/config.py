@@ -102,6 +102,10 @@ class ContactConfig:
 
     reference_frames: int = 5  # frames averaged into the no-contact reference at start
     top_fraction: float = 0.05  # score = mean of this largest fraction of |frame - reference| pixels
+    # The score's image: the camera's centre square at image_size x image_size (64: the models' own
+    # image), its |frame - reference| map smoothed by a Gaussian of sigma blur_px pixels (0: none).
+    image_size: int = 64
+    blur_px: float = 0.0
     # frames averaged before the score: the mean of the last n frames against the reference (1:
     # the frame alone). The camera's noise averages down, a stem's dent stays; lag (n - 1) / 2 frames.
     score_frames: int = 1
@@ -116,6 +120,10 @@ class ContactConfig:
     def __post_init__(self) -> None:
         if self.reference_frames < 1 or self.on_frames < 1 or self.off_frames < 1 or self.score_frames < 1:
             raise ValueError("reference_frames, score_frames, on_frames and off_frames must be >= 1")
+        if not 16 <= self.image_size <= 1024:
+            raise ValueError(f"image_size must be in 16..1024 pixels, got {self.image_size}")
+        if not (math.isfinite(self.blur_px) and 0.0 <= self.blur_px <= self.image_size / 4):
+            raise ValueError(f"blur_px must be in 0..image_size/4, got {self.blur_px}")
         if not 0.0 < self.top_fraction <= 1.0:
             raise ValueError(f"top_fraction must be in (0, 1], got {self.top_fraction}")
         if not 0.0 <= self.off_score < self.on_score:

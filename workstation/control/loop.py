@@ -105,6 +105,9 @@ class FrameInput:
     pose6: F64 | None  # robot pose at the exposure instant; None when sync found none
     orientation_xyzw: F64 | None = None  # the same pose's quaternion (for the sign)
     state: RobotState | None = None  # nearest robot state (push spec, phase, push_t_s)
+    # the image the contact score is taken on when [contact] image_size is not the models' 64
+    # (ControlStep.decode makes it); None: the model image
+    contact_image: F32 | None = None
 
 
 @dataclass(frozen=True)
@@ -197,7 +200,7 @@ class ControlLoop:
         self.steps += 1
         self._follow_push(frame.state)
         had_reference = self.contact.reference is not None
-        update = self.contact.update(frame.image)
+        update = self.contact.update(frame.image, frame.contact_image)
         reference = self.contact.reference
         if reference is not None and not had_reference:
             events.append(Event("no-contact reference captured"))

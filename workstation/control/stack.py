@@ -51,7 +51,7 @@ from workstation.control.loop import (
     current_location,
 )
 from workstation.models import DEFAULT_MODEL_DIR
-from workstation.models.preprocess import to_model_image
+from workstation.models.preprocess import MODEL_IMAGE_SIZE, to_model_image
 
 if TYPE_CHECKING:
     from workstation.models.folder import ModelBundle
@@ -291,8 +291,10 @@ class ControlStep:
                ) -> tuple[FrameInput, U8]:
         """The loop's input for a received frame; raises protocol.codec.DecodeError on a bad image."""
         bgr = frame_image(frame)
+        size = self.loop.contact_config.image_size
+        contact_image = to_model_image(bgr, size) if size != MODEL_IMAGE_SIZE else None
         return FrameInput(seq=frame.seq, capture_ns=capture_ns, image=to_model_image(bgr), pose6=pose6,
-                          orientation_xyzw=orientation_xyzw, state=state), bgr
+                          orientation_xyzw=orientation_xyzw, state=state, contact_image=contact_image), bgr
 
     def __call__(self, frame: TactileFrame, *, capture_ns: int, now_ns: int, seq: int,
                  stamp: int | Callable[[float], int], pose6: F64 | None = None,

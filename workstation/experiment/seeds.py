@@ -58,8 +58,8 @@ def _entries(data: dict[str, Any], status: str, where: str) -> list[SeedEntry]:
         if status == "evaluation" and not purpose:
             raise ConfigError(f"{where}: evaluation seed {seed} has no purpose")
         note = str(item.get("use", item.get("why", "")))
-        out.append(SeedEntry(seed, status, purpose, note, _date(item.get("written"), where, f"seed {seed}'s written")
-                             if "written" in item else None))
+        written = _date(item["written"], where, f"seed {seed}'s written") if "written" in item else None
+        out.append(SeedEntry(seed, status, purpose, note, written))
     return out
 
 
@@ -98,7 +98,8 @@ def status_note(seed: int, registry: SeedRegistry | None = None) -> str:
         return (f"Seed {seed} is NOT a registered evaluation seed (workstation/experiment/seeds.toml): "
                 "exploratory numbers, not results.")
     if e.status == "evaluation":
-        return f"Seed {seed}: registered evaluation seed ({e.purpose}, written {(e.written or reg.written).isoformat()})."
+        written = (e.written or reg.written).isoformat()
+        return f"Seed {seed}: registered evaluation seed ({e.purpose}, written {written})."
     if e.status == "tuning":
         return f"Seed {seed} is the TUNING seed: gains were chosen on it; not results."
     return f"Seed {seed} is RETIRED from evaluation ({e.note}): not results."
