@@ -53,6 +53,7 @@ def test_tuning_is_refused_on_every_evaluation_seed_and_allowed_on_the_tuning_se
 @pytest.mark.parametrize("script,args", [
     ("gain_sweep", ["--controller", "pd", "--kp", "1", "--kd", "1"]),
     ("action_effect", []),
+    ("contact_delay", []),
 ])
 def test_study_scripts_refuse_an_evaluation_seed_before_any_work(script: str, args: list[str],
                                                                  capsys: pytest.CaptureFixture[str]) -> None:

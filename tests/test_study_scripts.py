@@ -140,3 +140,14 @@ def test_frame_change_refuses_a_bad_command_line_before_any_work(tmp_path: Path,
         with pytest.raises(SystemExit) as exc:
             change.main(argv)
         assert exc.value.code == 2 and said in capsys.readouterr().err, argv
+
+
+def test_contact_delay_refuses_bad_variants_and_thresholds(capsys: Capture) -> None:
+    study = _script("contact_delay")
+    for args, what in ((["--variants", "128:2"], "SIZE:BLUR:TOP"),
+                       (["--variants", "8:0:0.1"], "16 <= SIZE"),
+                       (["--thresholds", "0,2"], "thresholds must be > 0"),
+                       (["--repeats", "0"], "--repeats")):
+        with pytest.raises(SystemExit) as exc:
+            study.main(args)
+        assert exc.value.code == 2 and what in capsys.readouterr().err, args
