@@ -98,3 +98,67 @@ def test_a_bound_graph_is_reused_without_exporting(bundles: tuple[ModelBundle, M
     path = export_graph(ours, "clm", tmp_path)
     stamp = path.stat().st_mtime_ns
     assert export_graph(ours, "clm", tmp_path) == path and path.stat().st_mtime_ns == stamp
+
+
+# --- two processes filling one cache (found running two experiment queues at once) ---------
+# The second process's OpenVINO compile_model failed with "filesystem error: cannot set
+# permissions ... .blob" while the first was writing the same blob; export and compile now
+# hold an flock on the cache folder. The race itself seldom shows with a model this small: the
+# first test checks that both processes go through the locked path and agree, the second that
+# the lock excludes another process.
+
+CHILD = """
+import sys
+from pathlib import Path
+import numpy as np
+from tests.test_inference_cache import inputs, small
+from workstation.models.inference import ExportedPredictor
+
+frames, reference = inputs()
+predictor = ExportedPredictor(small(21), "openvino", precision="f32", threads=1, cache_dir=Path(sys.argv[1]))
+np.save(sys.argv[2], np.asarray(predictor.locate(frames, reference)))
+"""
+
+
+def test_two_processes_fill_one_cache_at_once(tmp_path: Path) -> None:
+    pytest.importorskip("openvino")
+    import subprocess
+    import sys
+
+    cache = tmp_path / "cache"
+    root = Path(__file__).resolve().parents[1]
+    procs = [subprocess.Popen([sys.executable, "-c", CHILD, str(cache), str(tmp_path / f"out{i}.npy")],
+                              cwd=root, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+             for i in range(2)]
+    outs = [p.communicate(timeout=300)[0] for p in procs]
+    for p, out in zip(procs, outs, strict=True):
+        assert p.returncode == 0, out[-3000:]
+    a, b = (np.load(tmp_path / f"out{i}.npy") for i in range(2))
+    np.testing.assert_array_equal(a, b)
+    assert list(cache.rglob("*.blob")), "OpenVINO wrote no compiled blob to the cache"
+    locks = {p.parent.name for p in cache.rglob(".lock")}
+    assert "openvino" in locks and len(locks) == 2, f"export and compile must both lock: {locks}"
+
+
+def test_the_cache_lock_excludes_another_process(tmp_path: Path) -> None:
+    import fcntl
+    import subprocess
+    import sys
+
+    from workstation.models.inference import cache_lock
+
+    holder = ("import sys, time\nfrom pathlib import Path\n"
+              "from workstation.models.inference import cache_lock\n"
+              "with cache_lock(Path(sys.argv[1])):\n    print('held', flush=True)\n    time.sleep(30)\n")
+    root = Path(__file__).resolve().parents[1]
+    p = subprocess.Popen([sys.executable, "-c", holder, str(tmp_path)], cwd=root, stdout=subprocess.PIPE,
+                         text=True)
+    try:
+        assert p.stdout is not None and p.stdout.readline().strip() == "held"
+        with (tmp_path / ".lock").open("a") as f, pytest.raises(BlockingIOError):
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    finally:
+        p.kill()
+        p.wait(timeout=30)
+    with cache_lock(tmp_path):  # the holder is gone: the lock is free again
+        pass

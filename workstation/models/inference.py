@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import fcntl
 import hashlib
 import io
 import itertools
@@ -55,7 +56,7 @@ import os
 import time
 import warnings
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -506,21 +507,42 @@ def export_graph(bundle: ModelBundle, name: str, cache_dir: Path | None = None) 
     folder = export_dir(bundle, cache_dir)
     path = folder / _graph_file(bundle, name)
     weights = _weights_digest(bundle, name)
-    if path.is_file():
-        why = _unbound(path, weights)
-        if why is None:
-            return path
-        log.warning("cached graph %s not used: %s; exporting it again from the weights", path, why)
+    if path.is_file() and _unbound(path, weights) is None:
+        return path
     folder.mkdir(parents=True, exist_ok=True)
-    module, args, ins, outs, dynamic = _graph_spec(bundle, name)
-    t0 = time.perf_counter()
-    # Said before it starts: the first export of a model folder takes minutes on a 2-core CPU.
-    log.info("exporting the %s graph to %s (once per model folder; the TFM's takes 1-4 min on a 2-core "
-             "CPU, the others seconds)", name, path)
-    _export(module, args, ins, outs, path, dynamic)
-    _bind(path, weights)
-    log.info("exported %s in %.1f s", path, time.perf_counter() - t0)
+    # Two commands started together (two experiment queues, a test beside a demo) share the
+    # cache: the second waits for the first's export and then uses it.
+    with cache_lock(folder):
+        if path.is_file():
+            why = _unbound(path, weights)
+            if why is None:
+                return path
+            log.warning("cached graph %s not used: %s; exporting it again from the weights", path, why)
+        module, args, ins, outs, dynamic = _graph_spec(bundle, name)
+        t0 = time.perf_counter()
+        # Said before it starts: the first export of a model folder takes minutes on a 2-core CPU.
+        log.info("exporting the %s graph to %s (once per model folder; the TFM's takes 1-4 min on a "
+                 "2-core CPU, the others seconds)", name, path)
+        _export(module, args, ins, outs, path, dynamic)
+        _bind(path, weights)
+        log.info("exported %s in %.1f s", path, time.perf_counter() - t0)
     return path
+
+
+@contextlib.contextmanager
+def cache_lock(folder: Path) -> Iterator[None]:
+    """Hold an exclusive lock on a cache folder across processes (``flock`` on ``folder/.lock``).
+
+    OpenVINO's compiled-blob cache is not safe to fill from two processes at once: the second
+    ``compile_model`` fails with "cannot set permissions" on the first's half-written blob.
+    """
+    folder.mkdir(parents=True, exist_ok=True)
+    with (folder / ".lock").open("a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 # --- the cache entry bound to its weights (issue 16) ---------------------------------------
@@ -604,7 +626,8 @@ class _OpenVINOEngine:
         config: dict[str, Any] = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": threads}
         if precision != "default":
             config["INFERENCE_PRECISION_HINT"] = precision
-        self._compiled = core.compile_model(str(path), "CPU", config)
+        with cache_lock(cache_dir / "openvino"):
+            self._compiled = core.compile_model(str(path), "CPU", config)
         self._request = self._compiled.create_infer_request()
         got = str(self._compiled.get_property("INFERENCE_PRECISION_HINT")).lower()
         self.precision = "bf16" if "bf16" in got or "bfloat16" in got else (
