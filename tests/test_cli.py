@@ -117,7 +117,8 @@ def test_the_demo_flags_a_push_the_controller_did_not_really_run() -> None:
     ok = PushRecord("pd", 2, 1, compute_ms=[1.0] * 100, contact_steps=60, skipped=(4, 10))
     assert ok.doubts() == []
     blind = PushRecord("pd", 2, 1, compute_ms=[1.0] * 100, contact_steps=0, skipped=(0, 0))
-    assert blind.doubts() == ["the controller never detected contact"]
+    [doubt] = blind.doubts()
+    assert doubt.startswith("the controller never detected contact") and "on_score" in doubt
     assert PushRecord("open-loop", 2, 1, compute_ms=[0.1] * 100).doubts() == []
     behind = PushRecord("dfpc", 1, 1, compute_ms=[90.0] * 20, contact_steps=15, skipped=(5, 105))
     assert behind.doubts() == ["the controller fell behind (100 frames skipped)"]

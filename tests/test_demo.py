@@ -44,6 +44,25 @@ def test_demo_runs_one_push_and_shuts_down_cleanly(tmp_path: Path) -> None:
     assert (tmp_path / "run-open-loop.rrd").stat().st_size > 0
 
 
+
+@pytest.mark.slow
+def test_the_demo_pd_finds_a_stem_near_the_tip_and_acts_on_it(tmp_path: Path) -> None:
+    """The demo's zone 1 (a stem between the middle and the tip) with the shipped folder: the
+    controller declares contact and turns the wrist. With the 64 x 64 contact score it never
+    declared contact there, and the demo flagged the push (issue 19, the fifth look)."""
+    lines: list[str] = []
+    cfg = DemoConfig(port=free_port(), controllers=("pd",), zones=(1,), pushes=1, out_dir=tmp_path,
+                     run_rrd=False, startup_timeout_s=120.0, push_timeout_s=60.0, total_timeout_s=240.0)
+    rc = run_demo(cfg, say=lines.append)
+    text = "\n".join(lines)
+    assert rc == 0, text
+    assert "never detected contact" not in text, text
+    rows = json.loads((tmp_path / "demo.json").read_text())["rows"]
+    assert [(r["controller"], r["zone"], r["trials"]) for r in rows] == [("pd", 1, 1)]
+    assert rows[0]["action_integral_mean"] > 0.1, rows  # PD turned the wrist
+    log = (tmp_path / "demo-logs" / "run-pd.log").read_text()
+    assert "contact at s=" in log, log[-2000:]
+
 def test_a_child_that_ignores_sigterm_is_killed_by_its_pid(tmp_path: Path) -> None:
     procs = ProcessSet()
     # A real interpreter that ignores SIGTERM (as a hung child would) and says when it is up.

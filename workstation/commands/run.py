@@ -327,7 +327,8 @@ def _warn_if_invalid(kind: str, st: Any) -> None:
     seen = st.steps + st.skipped
     if kind in ("pd", "dfpc") and st.steps > 0 and st.contact_steps == 0:
         log.warning("%s never detected contact in %d steps: it commanded zero throughout (was the stem "
-                    "touched? on a loaded machine the contact tracker can miss a short push)", kind, st.steps)
+                    "touched? on a loaded machine the contact tracker can miss a short push; on a quiet one, "
+                    "the contact may be too faint for [contact] on_score)", kind, st.steps)
     if seen and st.skipped > FELL_BEHIND_SHARE * seen:
         log.warning("the controller fell behind: %d of %d frames skipped (compute p50 %.1f ms, a frame "
                     "every 16.7 ms at 60 Hz); its figures reflect the machine's load", st.skipped, seen,

@@ -120,7 +120,8 @@ class PushRecord:
         """Why this push's figures may not be the controller's (issue 20: load changed results)."""
         out = []
         if self.controller in ("pd", "dfpc") and self.compute_ms and not self.contact_steps:
-            out.append("the controller never detected contact")
+            out.append("the controller never detected contact (its contact score stayed under "
+                       "[contact] on_score: the machine's load, or a contact too faint for the score)")
         if self.skipped is not None and self.compute_ms:
             skipped = self.skipped[1] - self.skipped[0]
             if skipped > 0.25 * (skipped + len(self.compute_ms)):
@@ -447,7 +448,7 @@ class _DemoRun:
         doubts = rec.doubts()
         if doubts:
             where = f"{finger + ' ' if self.fleet else ''}{rec.controller} zone {rec.zone} push {rec.index}"
-            line += f"\n  [!] not a valid result: {'; '.join(doubts)} (machine under load?)"
+            line += f"\n  [!] not a valid result: {'; '.join(doubts)}"
             self.doubtful.append(f"{where}: {'; '.join(doubts)}")
         self.say(line)
         self.viz.event(line)
@@ -471,7 +472,8 @@ class _DemoRun:
                  f"{len(self.codes)} processes ended {ended}")
         if self.doubtful:
             self.say(f"demo: {len(self.doubtful)} result(s) flagged [!], not the controller's own: "
-                     + "; ".join(self.doubtful) + ". Rerun on a quieter machine.")
+                     + "; ".join(self.doubtful) + ". Rerun on a quieter machine; a contact never detected "
+                     "on a quiet one is the contact score's ([contact] in docs/controller.md).")
         for f in self.failures:
             print(f"demo: {f}", file=sys.stderr)
         return 1 if self.failures else 0
