@@ -97,16 +97,17 @@ def _pushes(seed: int, repeats: int, sizes: list[int]) -> list[tuple[int, int, d
 
 def delays(pushes: list[tuple[int, int, dict[int, np.ndarray]]], variant: tuple[int, float, float],
            thresholds: list[float], score_frames: int = 3, reference_frames: int = 5) -> dict[str, Any]:
-    from workstation.control.contact import displacement_score
+    from workstation.control.config import ContactConfig
+    from workstation.control.contact import ContactTracker
 
     size, blur, top = variant
+    cfg = ContactConfig(reference_frames=reference_frames, top_fraction=top, score_frames=score_frames,
+                        image_size=size, blur_px=blur, on_score=1e9, off_score=0.0)  # scores only
     traces = []
     for zone, touch, frames in pushes:
-        images = frames[size]
-        ref = images[:reference_frames].mean(axis=0)
-        recent = (images[max(reference_frames, i - score_frames + 1):i + 1].mean(axis=0)
-                  for i in range(reference_frames, len(images)))  # the mean of the last frames
-        scores = np.array([displacement_score(im, ref, top, blur) for im in recent])
+        tracker = ContactTracker(cfg)  # the controller's own: reference, mean of the last frames
+        updates = (tracker.update(im, im) for im in frames[size])
+        scores = np.array([u.score for u in updates if u.score is not None])
         traces.append((zone, touch - reference_frames, scores))
     floor = max(float(s[:max(1, k - NOISE_MARGIN_FRAMES)].max()) for _, k, s in traces)
     out: dict[str, Any] = {"image_size": size, "blur_px": blur, "top_fraction": top, "noise_floor": floor,
