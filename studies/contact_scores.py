@@ -102,21 +102,28 @@ def push_scores(folder: Path, top_fraction: float, episodes: int, first: int = 5
     return out
 
 
-def _decoded_pushes(folder: Path, episodes: int, size: int) -> Any:
-    """Each recorded push's frames as (zone, [(model image, score image)]), the score image the
-    camera's centre square at ``size`` (to_model_image, as ControlStep.decode makes it)."""
+def _recorded_pushes(folder: Path, episodes: int) -> Any:
+    """Each of the first ``episodes`` recorded pushes as (its zone, its camera frames as BGR
+    images in capture order), decoded from the JPEGs."""
     from protocol.images import frame_image
     from protocol.messages import TactileFrame
     from workstation.data.dataset import _decoded
     from workstation.data.episode import list_episodes, read_episode
-    from workstation.models.preprocess import to_model_image
 
     for path in list_episodes(folder)[:episodes]:
         episode = read_episode(path)
         frames, _ = _decoded(episode.frames, TactileFrame)
-        bgrs = [frame_image(f) for f in sorted(frames, key=lambda f: f.capture_wall_ns)]
         yield (episode.meta.get("zone", "?"),
-               [(to_model_image(b), to_model_image(b, size)) for b in bgrs])
+               [frame_image(f) for f in sorted(frames, key=lambda f: f.capture_wall_ns)])
+
+
+def _decoded_pushes(folder: Path, episodes: int, size: int) -> Any:
+    """Each recorded push's frames as (zone, [(model image, score image)]), the score image the
+    camera's centre square at ``size`` (to_model_image, as ControlStep.decode makes it)."""
+    from workstation.models.preprocess import to_model_image
+
+    for zone, bgrs in _recorded_pushes(folder, episodes):
+        yield zone, [(to_model_image(b), to_model_image(b, size)) for b in bgrs]
 
 
 def tracker_scores(folder: Path, top_fraction: float, score_frames: int, episodes: int,
@@ -166,13 +173,8 @@ def push_scores_at(folder: Path, size: int | None, top_fraction: float, episodes
     the square as the camera gives it)."""
     import cv2
 
-    from protocol.images import frame_image
-    from protocol.messages import TactileFrame
-    from workstation.data.dataset import _decoded
-    from workstation.data.episode import list_episodes, read_episode
-
-    def square(f: TactileFrame) -> np.ndarray:
-        im = frame_image(f).astype(np.float32) / 255.0
+    def square(bgr: np.ndarray) -> np.ndarray:
+        im = bgr.astype(np.float32) / 255.0
         h, w = im.shape[:2]
         side = min(h, w)
         im = im[(h - side) // 2:(h - side) // 2 + side, (w - side) // 2:(w - side) // 2 + side]
@@ -180,12 +182,8 @@ def push_scores_at(folder: Path, size: int | None, top_fraction: float, episodes
             im = cv2.resize(im, (size, size), interpolation=cv2.INTER_AREA)
         return np.ascontiguousarray(im.transpose(2, 0, 1))  # (3, H, W), as the model image
 
-    def pushes() -> Any:
-        for ep in list_episodes(folder)[:episodes]:
-            frames, _ = _decoded(read_episode(ep).frames, TactileFrame)
-            yield [square(f) for f in sorted(frames, key=lambda f: f.capture_wall_ns)]
-
-    out = _push_summary(pushes(), top_fraction, first)
+    pushes = ([square(b) for b in bgrs] for _, bgrs in _recorded_pushes(folder, episodes))
+    out = _push_summary(pushes, top_fraction, first)
     noise = out["first_frames_p99"]
     return {"size": size or "full", **out,
             "peak_p50_over_noise": out["peak_p50"] / noise if noise > 0 else None}
