@@ -509,7 +509,6 @@ def export_graph(bundle: ModelBundle, name: str, cache_dir: Path | None = None) 
     weights = _weights_digest(bundle, name)
     if path.is_file() and _unbound(path, weights) is None:
         return path
-    folder.mkdir(parents=True, exist_ok=True)
     # Two commands started together (two experiment queues, a test beside a demo) share the
     # cache: the second waits for the first's export and then uses it.
     with cache_lock(folder):
