@@ -147,18 +147,20 @@ def test_the_cache_lock_excludes_another_process(tmp_path: Path) -> None:
 
     from workstation.models.inference import cache_lock
 
-    holder = ("import sys, time\nfrom pathlib import Path\n"
+    # The holder keeps the lock until its stdin closes: no sleep to outlast.
+    holder = ("import sys\nfrom pathlib import Path\n"
               "from workstation.models.inference import cache_lock\n"
-              "with cache_lock(Path(sys.argv[1])):\n    print('held', flush=True)\n    time.sleep(30)\n")
+              "with cache_lock(Path(sys.argv[1])):\n    print('held', flush=True)\n    sys.stdin.read()\n")
     root = Path(__file__).resolve().parents[1]
-    p = subprocess.Popen([sys.executable, "-c", holder, str(tmp_path)], cwd=root, stdout=subprocess.PIPE,
-                         text=True)
+    p = subprocess.Popen([sys.executable, "-c", holder, str(tmp_path)], cwd=root, stdin=subprocess.PIPE,
+                         stdout=subprocess.PIPE, text=True)
     try:
         assert p.stdout is not None and p.stdout.readline().strip() == "held"
         with (tmp_path / ".lock").open("a") as f, pytest.raises(BlockingIOError):
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
     finally:
-        p.kill()
-        p.wait(timeout=30)
+        assert p.stdin is not None
+        p.stdin.close()  # the holder lets go and exits
+        p.wait(timeout=60)
     with cache_lock(tmp_path):  # the holder is gone: the lock is free again
         pass
