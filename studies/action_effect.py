@@ -15,7 +15,10 @@ horizon step k it reports, medians over the samples:
 - **drift**: |s_k(0) - s_now|, where the stem goes with no further correction;
 - **effect of 1 rad/s**: |s_k(+R) - s_k(-R)| / 2R, what a yaw rate held from now changes;
 - **sign agreement**: how often s_k(+R) - s_k(-R) has the sign the controllers assume
-  (``stem_shift_sign``, docs/controller.md), among samples where it is above 1e-5.
+  (``stem_shift_sign``, docs/controller.md), among samples where it is above 1e-5;
+- **step response**: g (s_k(+R) - s_k(-R)) / 2R, signed, its median and mean: what a
+  linear action-conditioned forecast adds per rad/s of g u held from now
+  (``studies/pfc_trials.py --step FILE`` reads it from ``--json``).
 
 The rotation is about the stem's contact line, so it leaves s where it is at first and
 moves it only through what the new angle does to the sliding afterwards.
@@ -32,9 +35,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from protocol.settings import ConfigError
-from workstation.experiment.seeds import refuse_tuning
+from trial_args import check_repeats, parse_zones, refuse_evaluation_seed
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -49,22 +50,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--every", type=int, default=2, help="probe every N-th control step in contact")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
-    try:
-        zones = [int(z) for z in args.zones.split(",")]
-    except ValueError:
-        p.error(f"--zones: expected comma-separated zones, got {args.zones!r}")
-    if not zones or not set(zones) <= {1, 2, 3}:
-        p.error(f"--zones: zones are 1, 2, 3, got {args.zones!r}")
-    if not 1 <= args.repeats <= 50:
-        p.error("--repeats must be 1..50")
+    zones = parse_zones(p, args.zones)
+    check_repeats(p, args.repeats)
     if not 0.0 < args.rate <= 1.0:
         p.error("--rate must be in (0, 1] rad/s (the bridge's residual yaw limit is 1)")
     if not 1 <= args.horizon <= 60:
         p.error("--horizon must be 1..60 frames")
-    try:
-        refuse_tuning(args.seed)  # a design diagnostic spends an evaluation seed as tuning does
-    except ConfigError as exc:
-        p.error(str(exc))
+    refuse_evaluation_seed(p, args.seed)
     if args.every < 1:
         p.error("--every must be >= 1")
 
@@ -85,6 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     drift: list[np.ndarray] = []
     effect: list[np.ndarray] = []
     signs: list[np.ndarray] = []
+    signed: list[np.ndarray] = []
     state = {"steps": 0}
 
     def probe(world: Any, motion: Any, now_ns: int) -> None:
@@ -105,6 +98,7 @@ def main(argv: list[str] | None = None) -> int:
         drift.append(np.abs(free - s_now))
         effect.append(np.abs(hi - lo) / (2 * args.rate))
         signs.append(np.where(np.abs(hi - lo) > 1e-5, np.sign(hi - lo) * g, 0.0))
+        signed.append(g * (hi - lo) / (2 * args.rate))
 
     t0 = time.perf_counter()
     for sp in specs:
@@ -113,22 +107,25 @@ def main(argv: list[str] | None = None) -> int:
     if not drift:
         print("no control step in contact was probed", file=sys.stderr)
         return 1
-    d, e, sg = np.stack(drift), np.stack(effect), np.stack(signs)
+    d, e, sg, st = np.stack(drift), np.stack(effect), np.stack(signs), np.stack(signed)
     rows = []
     print(f"{len(d)} samples from {len(specs)} trials under {args.controller}, seed {args.seed}, "
           f"R = {args.rate:g} rad/s ({time.perf_counter() - t0:.0f} s)")
-    print("| k | ms ahead | drift, median | effect of 1 rad/s, median | effect / drift | sign as assumed |")
-    print("|---|---|---|---|---|---|")
+    print("| k | ms ahead | drift, median | effect of 1 rad/s, median | effect / drift | sign as assumed "
+          "| step response, median / mean |")
+    print("|---|---|---|---|---|---|---|")
     for k in range(args.horizon):
         nonzero = sg[:, k] != 0
         agree = float(np.mean(sg[nonzero, k] > 0)) if nonzero.any() else float("nan")
         row = {"k": k + 1, "ms": (k + 1) * 1e3 / cfg.frame_rate_hz, "drift_median": float(np.median(d[:, k])),
                "effect_per_rad_s_median": float(np.median(e[:, k])),
                "ratio_median": float(np.median(e[:, k] / np.maximum(d[:, k], 1e-9))),
-               "sign_agreement": agree}
+               "sign_agreement": agree, "step_median": float(np.median(st[:, k])),
+               "step_mean": float(np.mean(st[:, k]))}
         rows.append(row)
         print(f"| {row['k']} | {row['ms']:.0f} | {row['drift_median']:.5f} | "
-              f"{row['effect_per_rad_s_median']:.5f} | {row['ratio_median']:.3f} | {agree:.2f} |")
+              f"{row['effect_per_rad_s_median']:.5f} | {row['ratio_median']:.3f} | {agree:.2f} | "
+              f"{row['step_median']:+.5f} / {row['step_mean']:+.5f} |")
     if args.json:
         args.json.write_text(json.dumps({"controller": args.controller, "seed": args.seed,
                                          "repeats": args.repeats, "zones": zones, "rate": args.rate,

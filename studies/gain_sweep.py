@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from trial_args import check_repeats, parse_zones, refuse_evaluation_seed
 
 from protocol.settings import ConfigError
 
@@ -58,16 +59,6 @@ def _floats(text: str, name: str, p: argparse.ArgumentParser) -> list[float]:
     return values
 
 
-def _refuse_evaluation_seed(p: argparse.ArgumentParser, seed: int) -> None:
-    """Gains chosen on an evaluation seed would spend it (workstation/experiment/seeds.toml)."""
-    from workstation.experiment.seeds import refuse_tuning
-
-    try:
-        refuse_tuning(seed)
-    except ConfigError as exc:
-        p.error(str(exc))
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--controller", choices=("pd", "dfpc", "dfpc-oracle"), required=True)
@@ -89,19 +80,13 @@ def main(argv: list[str] | None = None) -> int:
                         "measured: the controller's step benched on this machine at start)")
     args = p.parse_args(argv)
     kps, kds = _floats(args.kp, "kp", p), _floats(args.kd, "kd", p)
-    try:
-        zones = [int(z) for z in args.zones.split(",")]
-    except ValueError:
-        p.error(f"--zones: expected comma-separated zones, got {args.zones!r}")
-    if not set(zones) <= {1, 2, 3}:
-        p.error(f"--zones: zones are 1, 2, 3, got {args.zones!r}")
-    if not 1 <= args.repeats <= 50:
-        p.error("--repeats must be 1..50")
+    zones = parse_zones(p, args.zones)
+    check_repeats(p, args.repeats)
     if args.model is not None and not args.model.is_dir():
         p.error(f"--model {args.model}: not a folder")
     if len(kps) * len(kds) > 64:
         p.error("at most 64 settings a sweep")
-    _refuse_evaluation_seed(p, args.seed)
+    refuse_evaluation_seed(p, args.seed)
     from workstation.experiment.latency import parse_latency
 
     try:

@@ -33,9 +33,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from pair_localiser import pair_net, pair_read
-
-from protocol.settings import ConfigError
-from workstation.experiment.seeds import refuse_tuning
+from trial_args import refuse_evaluation_seed
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -56,10 +54,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"{args.pair}: no such file")
     if not 1 <= args.repeats <= 50 or not all(np.isfinite(scales)):
         p.error("--repeats must be 1..50 and --scales finite")
-    try:
-        refuse_tuning(args.seed)  # a design diagnostic spends an evaluation seed as tuning does
-    except ConfigError as exc:
-        p.error(str(exc))
+    refuse_evaluation_seed(p, args.seed)
 
     import torch
 

@@ -242,6 +242,34 @@ def test_a_frame_hook_that_rolls_the_world_forward_leaves_the_trial_as_it_was() 
     assert np.array_equal(np.isnan(a), np.isnan(b)) and np.nanmax(np.abs(a - b)) < 1e-6
 
 
+def test_a_loop_hook_swaps_the_controller_that_drives_the_trial() -> None:
+    """studies/pfc_trials.py replaces the trial loop's controller through ``loop_hook``: it is
+    called once, before the push, with the loop and the live world, and the controller it puts
+    in is the one whose commands the trial records."""
+    from workstation.control.controllers import ControlInput, Controller, ControlOutput
+    from workstation.control.loop import ControlLoop
+    from workstation.experiment.runner import run_trial
+    from workstation.sim.world import SimWorld
+
+    class Constant(Controller):
+        def step(self, inp: ControlInput) -> ControlOutput:
+            return ControlOutput(0.25, 0.25, (), True)
+
+    cfg = ExperimentConfig(linear_duration_s=0.6, settle_s=0.1)
+    spec = plan_trials(3, ["open-loop"], ["linear"], ["single"], [2], 1)[0]
+    seen: list[tuple[Any, Any]] = []
+
+    def hook(loop: Any, world: Any, motion: Any) -> None:
+        seen.append((loop, world))
+        loop.controller = Constant(loop.controller_config)
+
+    plain = run_trial(spec, cfg, None)
+    swapped = run_trial(spec, cfg, None, loop_hook=hook)
+    assert len(seen) == 1 and isinstance(seen[0][0], ControlLoop) and isinstance(seen[0][1], SimWorld)
+    assert set(plain.action_rad_s) == {0.0}
+    assert len(swapped.action_rad_s) > 20 and set(swapped.action_rad_s) == {0.25}
+
+
 @pytest.mark.slow
 def test_the_latency_is_measured_at_start_and_a_rerun_from_its_json_gives_the_same_rows(
         tmp_path: Path, tiny_model: Path, short_config: Path) -> None:

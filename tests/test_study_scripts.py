@@ -4,6 +4,7 @@ the pair localiser through its own module rather than each other's private funct
 from __future__ import annotations
 
 import importlib
+import json
 import sys
 from pathlib import Path
 from types import ModuleType
@@ -151,3 +152,132 @@ def test_contact_delay_refuses_bad_variants_and_thresholds(capsys: Capture) -> N
         with pytest.raises(SystemExit) as exc:
             study.main(args)
         assert exc.value.code == 2 and what in capsys.readouterr().err, args
+
+
+def test_pfc_trials_refuses_bad_settings_and_the_evaluation_seeds(capsys: Capture) -> None:
+    study = _script("pfc_trials")
+    for argv, what in ((["--points", "18,40"], "--points must lie in 1..36"),
+                       (["--candidates", "-1,1"], "--candidates"),
+                       (["--candidates", "-1,0.5,2"], "--candidates"),
+                       (["--candidates", "-1,0.5,x"], "--candidates"),
+                       (["--tau", "0"], "--tau"),
+                       (["--baselines", "pd,bogus"], "--baselines"),
+                       (["--seed", "859296"], "evaluation seed")):
+        with pytest.raises(SystemExit) as exc:
+            study.main(argv)
+        assert exc.value.code == 2 and what in capsys.readouterr().err, argv
+
+
+def test_pfc_trials_refines_the_best_candidate_to_the_parabola_s_vertex() -> None:
+    study = _script("pfc_trials")
+    u = np.array([-1.0, -0.5, 0.0, 0.5, 1.0])
+    assert study.parabola_min(u, (u - 0.2) ** 2) == pytest.approx(0.2)
+    assert study.parabola_min(u, (u + 3.0) ** 2) == -1.0  # the grid's end is kept
+    assert study.parabola_min(u, np.array([3.0, 2.0, 1.0, 1.0, 2.0])) == pytest.approx(0.25)
+
+
+
+def test_action_model_recovers_a_known_linear_response_and_the_forecast_rolls_it_forward() -> None:
+    """A synthetic stem that drifts at a constant rate and answers the turn g u through a known
+    impulse response: the FIR fit recovers it exactly, and pfc_trials' LinearForecast, fed the
+    same history, predicts what the system then does under a turn held from now."""
+    model, trials = _script("action_model"), _script("pfc_trials")
+    rng = np.random.default_rng(0)
+    h_true = np.array([0.0, -0.002, 0.001, 0.004, 0.006, 0.006, 0.004, 0.002])
+    horizon, memory, n = 12, len(h_true), 400
+
+    def stem(gu: np.ndarray) -> np.ndarray:
+        t = np.arange(len(gu))
+        forced = np.array([sum(h_true[m - 1] * gu[i - m] for m in range(1, memory + 1) if i - m >= 0)
+                           for i in range(len(gu))])
+        return 0.3 + 0.001 * t + forced
+
+    series = []
+    for _ in range(3):
+        gu = rng.normal(0.0, 0.5, n)
+        series.append({"s": stem(gu), "gu": gu, "g": np.array([1.0])})
+    x, y = model.design(series, horizon, memory)
+    theta = np.linalg.lstsq(x, y, rcond=None)[0]
+    assert np.allclose(theta[2 * horizon:], h_true, atol=1e-8)
+    coef = {"alpha": theta[:horizon].tolist(), "c": theta[horizon:2 * horizon].tolist(),
+            "h": theta[2 * horizon:].tolist()}
+    assert min(model.r2_per_k(series, coef)) > 0.999999
+
+    # now is t = 60: the turns commanded before it are known, s_t with them; u is held from t
+    past = rng.normal(0.0, 0.5, 60)
+    s_hist = stem(np.concatenate([past, [0.0]]))  # s_0 .. s_t (s_t does not depend on u_t)
+    forecast = trials.LinearForecast(coef, 1.0 / 60.0)
+    forecast.s = list(s_hist[-3:])
+    forecast.gu = list(past)
+    s_ref = 0.25
+    a, b = forecast.errors(s_hist[-1] - s_ref, s_ref, 1.0)
+    for u in (-0.7, 0.0, 0.4):
+        future = stem(np.concatenate([past, np.full(horizon + 1, u)]))[len(past) + 1:]  # s_{t+1} .. s_{t+H}
+        assert np.allclose(s_ref + a + u * b, future[:horizon], atol=1e-9), u
+
+
+def test_action_model_and_yaw_step_response_refuse_bad_command_lines(tmp_path: Path, capsys: Capture) -> None:
+    fit, step = _script("action_model"), _script("yaw_step_response")
+    for argv, what in ((["--data", str(tmp_path / "nope"), "--val", str(tmp_path)], "nope: no such folder"),
+                       (["--data", str(tmp_path), "--val", str(tmp_path)], "--val must not be one of"),
+                       (["--data", str(tmp_path), "--val", str(tmp_path / "v")], "no such folder"),
+                       (["--data", str(tmp_path), "--val", str(tmp_path.parent), "--delays", "0,99"],
+                        "--delays must lie in")):
+        with pytest.raises(SystemExit) as exc:
+            fit.main(argv)
+        assert exc.value.code == 2 and what in capsys.readouterr().err, argv
+    for argv, what in ((["--rate", "0"], "--rate"), (["--zones", "4"], "--zones"),
+                       (["--horizon", "0"], "--horizon"), (["--seed", "859296"], "evaluation seed")):
+        with pytest.raises(SystemExit) as exc:
+            step.main(argv)
+        assert exc.value.code == 2 and what in capsys.readouterr().err, argv
+
+
+def test_the_quadratic_kernel_s_step_response_is_zero_until_its_delay_then_a_parabola() -> None:
+    shape = _script("action_model").quadratic_shape(4, 10)
+    step = np.cumsum(shape)
+    assert np.allclose(step[:4], 0.0) and np.allclose(step[4:], (np.arange(5, 11) - 4) ** 2)
+
+
+def test_the_turn_model_fits_a_state_dependent_gain_and_forecasts_with_it(tmp_path: Path) -> None:
+    """Samples made by a known model (the drift and the turn's gain linear in the state): `fit`
+    recovers it, and TurnForecast, given the same state, predicts e_k(u) = e_t + drift + u g gain."""
+    tm = _script("turn_model")
+    rng = np.random.default_rng(1)
+    horizon, n = 4, len(tm.FEATURES)
+    w_true = rng.normal(0.0, 0.01, (horizon, 2 * n))
+    samples = []
+    for i in range(120):
+        e_t, v_t = rng.normal(0, 0.05), rng.normal(0, 0.1)
+        s_ref, gu = rng.uniform(0.2, 0.8), rng.uniform(-1, 1)
+        history = list(rng.normal(0, 0.5, 36))
+        row = tm.design_row(tm.features(e_t, v_t, s_ref, history), gu)
+        s_t = 0.5
+        samples.append({"scene": str(i % 12), "e_t": e_t, "v_t": v_t, "s_ref": s_ref, "s_t": s_t,
+                        "gu_history": history, "gu": gu, "after": list(s_t + w_true @ row)})
+    (tmp_path / "s.json").write_text(json.dumps({"seed": 11, "horizon": horizon, "samples": samples}))
+    assert tm.main(["fit", "--samples", str(tmp_path / "s.json"), "--out", str(tmp_path / "m.json"),
+                    "--ridge", "0"]) == 0
+    model = json.loads((tmp_path / "m.json").read_text())
+    assert np.allclose(model["weights"], w_true, atol=1e-9) and min(model["r2_left_out"]) > 0.999999
+
+    forecast = tm.TurnForecast(model, 1.0 / 60.0)
+    forecast.s, forecast.gu = [0.40, 0.41, 0.43], [0.1, -0.2, 0.3]
+    v = (0.43 - 0.40) / (2 / 60.0)
+    a, b = forecast.errors(0.03, 0.40, -1.0)
+    phi = tm.features(0.03, v, 0.40, [0.1, -0.2, 0.3])
+    for u in (-0.5, 0.8):  # the command u, g = -1: the model's input is g u
+        assert np.allclose(a + u * b, 0.03 + w_true @ tm.design_row(phi, -u), atol=1e-12)
+
+
+def test_turn_model_refuses_the_tuning_and_evaluation_seeds_and_missing_samples(tmp_path: Path,
+                                                                                capsys: Capture) -> None:
+    tm = _script("turn_model")
+    for argv, what in ((["record", "--seed", "101", "--out", str(tmp_path / "x")], "tuning seed"),
+                       (["record", "--seed", "859296", "--out", str(tmp_path / "x")], "evaluation seed"),
+                       (["record", "--seed", "11", "--zones", "5", "--out", str(tmp_path / "x")], "--zones"),
+                       (["fit", "--samples", str(tmp_path / "nope.json"), "--out", str(tmp_path / "m")],
+                        "no such file")):
+        with pytest.raises(SystemExit) as exc:
+            tm.main(argv)
+        assert exc.value.code == 2 and what in capsys.readouterr().err, argv

@@ -77,12 +77,16 @@ TrialObserver = Callable[[TrialSpec, StepLog], None]
 #: the sim clock (ns); for diagnostics that roll the world forward and restore it
 #: (studies/action_effect.py). Whatever it does to the world it must undo.
 FrameHook = Callable[[Any, MotionGenerator, int], None]
+#: Called once with the trial's freshly built loop, the live world and the motion generator,
+#: before the push; for studies whose law needs the world itself (studies/pfc_trials.py swaps
+#: the loop's controller for one that rolls the world forward under candidate yaw rates).
+LoopHook = Callable[[ControlLoop, Any, MotionGenerator], None]
 
 
 def run_trial(spec: TrialSpec, cfg: ExperimentConfig, stack: ControlStack | None = None,
               observer: TrialObserver | None = None,
               frame_hook: FrameHook | None = None, *, latency_ms: float | None = None,
-              plant: Plant | None = None) -> TrialResult:
+              plant: Plant | None = None, loop_hook: LoopHook | None = None) -> TrialResult:
     """Run one push to the end in the lockstep sim and score it, with ``stack``'s controller
     (workstation/control/stack.py; the defaults and no models when None), on ``plant`` (when
     None: the scene and renderer defaults, rendering what the stack's model was trained on), its
@@ -100,7 +104,10 @@ def run_trial(spec: TrialSpec, cfg: ExperimentConfig, stack: ControlStack | None
     limits = Limits()
     watchdog = CommandWatchdog(cfg.robot_id, limits.yaw_rate_rad_s, limits.absurd_yaw_rate_rad_s)
     motion = MotionGenerator(limits, watchdog, cfg.timestep_s)
-    control = ControlStep(_trial_loop(spec, cfg, stack, world, motion), cfg.robot_id)
+    loop = _trial_loop(spec, cfg, stack, world, motion)
+    if loop_hook is not None:
+        loop_hook(loop, world, motion)
+    control = ControlStep(loop, cfg.robot_id)
     backend = SimBackend(timestep_s=cfg.timestep_s, world=world)
     backend.connect()
     core = LockstepCore(backend, motion, robot_id=cfg.robot_id, period_ns=round(cfg.timestep_s * 1e9),
