@@ -153,3 +153,38 @@ def test_training_commands_run_on_data_without_truth(sets: dict[str, Path], tmp_
                  "--calibration", str(sets["calib-remove"]), "--out", str(out), "--steps", "2",
                  "--batch-size", "4", "--threads", "1", "--no-progress"]) == 0
     assert '"labels": "clm"' in capsys.readouterr().out
+
+
+def test_the_drift_label_mask_picks_the_push_frames_the_clm_labels(
+        sets: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """`train drift --label-on-score/--label-top-fraction`: a stricter contact mask labels fewer
+    push frames than the default one, the manifest and the log say how many, and bad values are
+    refused before any work. (The synthetic pushes' scores: 0 at rest, 0.16 at the 10th
+    percentile, 0.35-0.36 from the 25th up, so the default 0.03 labels every touching frame.)"""
+    from workstation.cli import main
+    from workstation.learning.drift import LabelMask
+
+    cfg = DriftTrainConfig(steps=2, batch_size=4, lr=1e-3, threads=1)
+    said: list[str] = []
+    default = train_drift(sets["pushes"], sets["val"], _model(tmp_path / "d"), cfg, log=said.append)
+    strict = train_drift(sets["pushes"], sets["val"], _model(tmp_path / "x"), cfg, log=lambda m: None,
+                         mask=LabelMask(top_fraction=0.05, on_score=0.3))
+    d, st = default["label_mask"], strict["label_mask"]
+    assert d["push_frames"] == st["push_frames"] > 0
+    assert 0 < st["push_frames_labelled"] < d["push_frames_labelled"]
+    assert st["on_score"] == 0.3 and d["on_score"] is None
+    assert any(f"{d['push_frames_labelled']} of {d['push_frames']} push frames labelled" in m for m in said)
+    manifest = json.loads((tmp_path / "x" / "model.json").read_text())
+    assert manifest["meta"]["drift"]["label_mask"]["on_score"] == 0.3
+    with pytest.raises(ValueError, match="no window in contact"):
+        train_drift(sets["pushes"], sets["val"], _model(tmp_path / "s"), cfg, log=lambda m: None,
+                    mask=LabelMask(on_score=1e3))
+
+    base = ["train", "drift", "--data", str(sets["pushes"]), "--val", str(sets["val"]), "--out",
+            str(tmp_path / "never"), "--steps", "1"]
+    for extra, said_err in ((["--label-top-fraction", "0"], "top_fraction must be in (0, 1]"),
+                            (["--label-on-score", "-1"], "on_score must be > 0"),
+                            (["--labels", "sim-truth", "--label-on-score", "0.01"], "need --labels clm")):
+        assert main(base + extra) == 2
+        assert said_err in capsys.readouterr().err
+        assert not (tmp_path / "never").exists()

@@ -50,6 +50,12 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--clm", type=Path, metavar="DIR",
                    help="drift, --labels clm: take the CLM that labels the pushes from this model folder "
                         "(default: the one in --out)")
+    p.add_argument("--label-top-fraction", type=float, default=None,
+                   help="drift, --labels clm: the push frames the CLM labels are those whose contact score "
+                        "on the model image (this largest fraction of pixels, default 0.05) reaches "
+                        "--label-on-score (default 0.03, the [contact] defaults the shipped head was trained "
+                        "with; on the membrane plant 0.02 and 0.008 keep most pushes near the tip)")
+    p.add_argument("--label-on-score", type=float, default=None, help="drift: see --label-top-fraction")
     p.add_argument("--calibration", type=Path, metavar="DIR",
                    help="drift: add this calibration set (tfm-workstation calibrate) by its rig labels: "
                         "its slides at known speeds and its held presses")
@@ -151,11 +157,18 @@ def run(args: argparse.Namespace) -> int:
 def _run_drift(args: argparse.Namespace) -> int:
     from protocol.settings import ConfigError
     from workstation.data.episode import EpisodeError
-    from workstation.learning.drift import DriftTrainConfig, train_drift
+    from workstation.learning.drift import DriftTrainConfig, LabelMask, train_drift
     from workstation.models.folder import ModelFolderError
 
     if args.val is None:
         raise ConfigError("train drift: --val FOLDER is required (episodes to score the head on)")
+    if args.labels != "clm" and (args.label_top_fraction is not None or args.label_on_score is not None):
+        raise ConfigError("train drift: --label-top-fraction and --label-on-score pick the frames the CLM "
+                          "labels; they need --labels clm")
+    try:
+        mask = LabelMask(args.label_top_fraction, args.label_on_score)
+    except ValueError as exc:
+        raise ConfigError(f"train drift: {exc}") from None
     batch = 64 if args.batch_size is None else args.batch_size
     lr = 1e-3 if args.lr is None else args.lr
     try:
@@ -163,7 +176,8 @@ def _run_drift(args: argparse.Namespace) -> int:
                                seed=args.seed, threads=args.threads, fp16_weights=not args.fp32_weights)
         record = train_drift(args.data, args.val, args.out, cfg,
                              log=(lambda m: None) if args.no_progress else print, labels=args.labels,
-                             calibration=args.calibration, clm_from=args.clm)
+                             calibration=args.calibration, clm_from=args.clm,
+                             mask=mask)
     except (EpisodeError, ModelFolderError, ValueError) as exc:
         raise ConfigError(f"train drift: {exc}") from None
     print(json.dumps({"model": "drift", "out": str(args.out), **record}))

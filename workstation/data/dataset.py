@@ -442,13 +442,20 @@ def fit_scaler(cache: FrameCache, episodes: Sequence[str]) -> Any:
     return PoseScaler.fit(rows)
 
 
-def image_contact(cache: FrameCache, rows: npt.NDArray[np.int64] | None = None) -> npt.NDArray[np.bool_]:
-    """Frames the image says are in contact: the controller's displacement score against the
-    episode's reference frame at or above its ``on_score`` (a rig signal, no ground truth)."""
+def image_contact(cache: FrameCache, rows: npt.NDArray[np.int64] | None = None,
+                  top_fraction: float | None = None, on_score: float | None = None) -> npt.NDArray[np.bool_]:
+    """Frames the image says are in contact: the controller's displacement score on the cached
+    (model-size) frame against the episode's reference frame, on its largest ``top_fraction`` of
+    pixels, at or above ``on_score`` (a rig signal, no ground truth). Either left None takes the
+    ``[contact]`` dataclass default (0.05, 0.03: the analytic plant's; on the membrane plant
+    that misses most pushes near the tip, docs/learning.md)."""
     from workstation.control.config import ContactConfig
     from workstation.control.contact import displacement_score
 
-    cfg = ContactConfig()
+    default = ContactConfig()
+    cfg = ContactConfig(top_fraction=default.top_fraction if top_fraction is None else top_fraction,
+                        on_score=default.on_score if on_score is None else on_score,
+                        off_score=0.0)
     ref_of = np.zeros(len(cache.frames), np.int64)
     for e in cache.episodes:
         ref_of[e.start:e.start + e.count] = e.reference

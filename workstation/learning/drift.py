@@ -55,6 +55,7 @@ class Windows:
     refs: np.ndarray  # the no-contact reference row of each window's episode
     s: np.ndarray  # the stem location per cache row the targets are made of (NaN: unknown)
     source: str = ""
+    labelled: int = 0  # frames with a location (of len(s))
 
 
 def windows_of(fc: Any, s: np.ndarray, context: int, horizon: int, stride: int, source: str) -> Windows:
@@ -69,7 +70,23 @@ def windows_of(fc: Any, s: np.ndarray, context: int, horizon: int, stride: int, 
     return Windows(fc, np.asarray(starts, int), np.asarray(refs, int), s, source)
 
 
-def clm_readings(fc: Any, clm: Any) -> np.ndarray:
+@dataclass(frozen=True)
+class LabelMask:
+    """Which push frames the CLM labels: those whose contact score on the model image (its largest
+    ``top_fraction`` of pixels) is at least ``on_score`` (:func:`image_contact`). None: the
+    ``[contact]`` dataclass default, which the shipped drift head was trained with."""
+
+    top_fraction: float | None = None
+    on_score: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.top_fraction is not None and not 0.0 < self.top_fraction <= 1.0:
+            raise ValueError(f"the label mask's top_fraction must be in (0, 1], got {self.top_fraction}")
+        if self.on_score is not None and not self.on_score > 0.0:
+            raise ValueError(f"the label mask's on_score must be > 0, got {self.on_score}")
+
+
+def clm_readings(fc: Any, clm: Any, mask: LabelMask | None = None) -> np.ndarray:
     """The CLM's location of every frame the image puts in contact (NaN elsewhere): what a rig reads."""
     from workstation.data.dataset import image_contact
     from workstation.learning.train import clm_diffs
@@ -79,7 +96,8 @@ def clm_readings(fc: Any, clm: Any) -> np.ndarray:
     refs = np.zeros(len(rows), int)
     for e in fc.episodes:
         refs[e.start:e.start + e.count] = e.reference
-    touching = image_contact(fc)
+    mask = mask or LabelMask()
+    touching = image_contact(fc, top_fraction=mask.top_fraction, on_score=mask.on_score)
     clm = clm.float().eval()
     with torch.no_grad():
         for i in range(0, len(rows), 512):
@@ -89,15 +107,18 @@ def clm_readings(fc: Any, clm: Any) -> np.ndarray:
     return out
 
 
-def label_windows(data: Path, labels: str, clm: Any, context: int, horizon: int, stride: int) -> Windows:
-    """Windows of recorded pushes in ``data``, labelled by the CLM (or, as an ablation, the truth)."""
+def label_windows(data: Path, labels: str, clm: Any, context: int, horizon: int, stride: int,
+                  mask: LabelMask | None = None) -> Windows:
+    """Windows of recorded pushes in ``data``, labelled by the CLM on the frames ``mask`` keeps
+    (or, as an ablation, by the truth)."""
     from workstation.data.dataset import FrameCache
 
     if labels not in LABELS:
         raise ValueError(f"labels must be one of {LABELS}, got {labels!r}")
     fc = FrameCache.build(data, None, progress=False, truth=labels == "sim-truth")
-    s = np.asarray(fc.s_true, np.float64) if labels == "sim-truth" else clm_readings(fc, clm)
+    s = np.asarray(fc.s_true, np.float64) if labels == "sim-truth" else clm_readings(fc, clm, mask)
     w = windows_of(fc, s, context, horizon, stride, f"{data} ({labels})")
+    w.labelled = int(np.isfinite(s).sum())
     if not len(w.starts):
         raise ValueError(f"{data}: no window in contact with a known stem location ({labels} labels)")
     return w
@@ -155,7 +176,7 @@ def score(head: DriftHead, w: Windows) -> dict[str, dict[str, float]]:
 
 def train_drift(data: Path, val: Path, out: Path, cfg: DriftTrainConfig, log: Any = print,
                 labels: str = "clm", calibration: Path | None = None,
-                clm_from: Path | None = None) -> dict[str, Any]:
+                clm_from: Path | None = None, mask: LabelMask | None = None) -> dict[str, Any]:
     """Train a drift head on ``data``, score it on ``val``, save it into the model folder ``out``.
 
     ``labels="clm"`` (the default) labels the pushes with the CLM of ``out`` (or of the model
@@ -163,6 +184,8 @@ def train_drift(data: Path, val: Path, out: Path, cfg: DriftTrainConfig, log: An
     ``calibration`` adds a calibration set's slides and presses by their rig labels;
     ``"sim-truth"`` is the ablation that reads the simulator's stem locations instead, recorded
     as such in the manifest. ``val`` is scored on the same labels as the training data.
+    ``mask`` picks the push frames the CLM labels (:class:`LabelMask`); the log and the manifest
+    say how many it kept.
     """
     from workstation.models.folder import load_model_folder, save_model_folder
 
@@ -181,12 +204,17 @@ def train_drift(data: Path, val: Path, out: Path, cfg: DriftTrainConfig, log: An
     torch.manual_seed(cfg.seed)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    sources = [label_windows(data, labels, clm, dcfg.context, dcfg.horizon, 1)]
+    mask = mask or LabelMask()
+    sources = [label_windows(data, labels, clm, dcfg.context, dcfg.horizon, 1, mask)]
+    pushes = sources[0]
+    how = (f"; contact mask top_fraction {mask.top_fraction or 'default'}, "
+           f"on_score {mask.on_score or 'default'}") if labels == "clm" else ""
+    log(f"drift head: {pushes.labelled} of {len(pushes.s)} push frames labelled ({labels}{how})")
     if calibration is not None:
         sources.append(calibration_windows(calibration, dcfg.context, dcfg.horizon, 1))
     else:
         log("drift head: no --calibration set: no slide at a known speed among the samples")
-    val_w = label_windows(val, labels, clm, dcfg.context, dcfg.horizon, 3)
+    val_w = label_windows(val, labels, clm, dcfg.context, dcfg.horizon, 3, mask)
     log("drift head: " + ", ".join(f"{len(w.starts)} windows of {w.source}" for w in sources)
         + f"; {len(val_w.starts)} validation windows of {val_w.source}")
     head, losses, seconds = _fit(sources, dcfg, cfg, log)
@@ -195,6 +223,8 @@ def train_drift(data: Path, val: Path, out: Path, cfg: DriftTrainConfig, log: An
               "clm": str(clm_from or out) if labels == "clm" else None,
               "calibration": str(calibration) if calibration is not None else None,
               "windows": {w.source: len(w.starts) for w in sources},
+              "label_mask": {"top_fraction": mask.top_fraction, "on_score": mask.on_score,
+                             "push_frames_labelled": pushes.labelled, "push_frames": len(pushes.s)},
               "steps": cfg.steps, "batch_size": cfg.batch_size,
               "lr": cfg.lr, "seed": cfg.seed, "seconds": seconds,
               "first_loss": float(np.mean(losses[:10])), "final_loss": float(np.mean(losses[-250:])),
