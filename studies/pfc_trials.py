@@ -1,5 +1,5 @@
-"""Would a forecast of the controller's *own* turn beat PD? A perfect action-conditioned model
-(the sim rolled forward under candidate yaw rates) driving a functional predictive controller.
+"""Would a forecast of the controller's *own* turn beat PD? Predictive functional control on an
+action-conditioned forecast: perfect (the sim rolled forward under candidate yaw rates) or learned.
 
     .venv/bin/python studies/pfc_trials.py --seed 101 --repeats 5 --json runs/pfc.json
 
@@ -23,9 +23,17 @@ through the best grid point and its neighbours, then through the controllers' ow
 and rate limit. Contact detection, s_t and s_ref are the shipped folder's, exactly as PD's.
 PD and open loop run on the same scenes, and the table pairs the law against PD.
 
+The same law runs on three other forecasts of e_k(u), each a row of its own: ``--step FILE``
+(``oracle-step-pfc``) the oracle's uncorrected future plus u g times a fixed step response
+(``studies/action_effect.py`` or ``studies/yaw_step_response.py`` JSON; one file, or three for
+zones 1-3 picked by s_ref); ``--linear FILE`` (``linear-pfc``) the linear forecast of
+``studies/action_model.py``; ``--turn-model FILE`` (``turn-pfc``) the state-dependent turn model of
+``studies/turn_model.py``, learned from rig signals only (``--turn-ablation`` for its ablations).
+The last two read only what the controller has: its CLM readings and the turns it commanded.
+
 A design diagnostic: it refuses the evaluation seeds of workstation/experiment/seeds.toml. The
-oracle needs the sim's truth, so nothing here can ship; a learned action-conditioned model
-would have to come close to it first.
+oracle rows need the sim's truth, so they cannot ship; they bound what a learned
+action-conditioned model could give.
 """
 
 from __future__ import annotations
