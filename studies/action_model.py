@@ -6,7 +6,7 @@
 ``studies/pfc_trials.py`` asks what a *perfect* action-conditioned forecast would let a
 predictive functional controller do. This fits the simplest forecast a rig could have: a
 linear one. On every recorded push, per frame t (rig signals only: the folder's CLM reading
-each frame the image puts in contact (``clm_in_contact``), smoothed over 3 readings; the
+each frame the image puts in contact (``LABEL_MASK``), smoothed over 3 readings; the
 wrist's yaw from the robot poses; the push direction), it fits by least squares, jointly over
 every horizon step k = 1..H,
 
@@ -36,30 +36,10 @@ import numpy as np
 FRAME_PERIOD_S = 1.0 / 60.0
 
 
-def clm_in_contact(fc: Any, clm: Any, top_fraction: float = 0.02, on_score: float = 0.008) -> np.ndarray:
-    """The CLM's reading of every frame whose 64 x 64 contact score (against its episode's
-    reference) is at least ``on_score`` on its largest ``top_fraction`` of pixels, NaN elsewhere.
-    The defaults are the settings the fourth look chose on the models' image (docs/experiments.md);
-    ``clm_readings``'s own mask (the dataclass defaults, on at 0.03 on the largest 5 %) misses
-    most pushes near the tip on the membrane plant."""
-    import torch
-
-    from workstation.control.contact import displacement_score
-    from workstation.learning.train import clm_diffs
-
-    out = np.full(len(fc.frames), np.nan)
-    for e in fc.episodes:
-        ref = np.asarray(fc.frames[e.reference], np.float32) / np.float32(255.0)
-        rows = np.arange(e.start, e.start + e.count)
-        touching = np.array([displacement_score(np.asarray(fc.frames[r], np.float32) / np.float32(255.0),
-                                                ref, top_fraction) >= on_score for r in rows])
-        if not touching.any():
-            continue
-        with torch.no_grad():
-            read = clm.float().eval()(clm_diffs(fc, rows[touching], np.full(int(touching.sum()),
-                                                                              e.reference))).float().numpy()
-        out[rows[touching]] = read
-    return out
+#: The push frames the CLM labels: the fourth look's contact setting on the models' image
+#: (docs/experiments.md). The `train drift` default (the largest 5 %, on at 0.03) misses most
+#: pushes near the tip on the membrane plant (docs/learning.md).
+LABEL_MASK = (0.02, 0.008)
 
 
 def episode_series(fc: Any, s: np.ndarray) -> list[dict[str, np.ndarray]]:
@@ -198,14 +178,22 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from workstation.data.dataset import FrameCache
+    from workstation.learning.drift import LabelMask, clm_readings
     from workstation.models.folder import DEFAULT_MODEL_DIR, load_clm
 
     torch.set_num_threads(1)
     clm = load_clm(args.model or DEFAULT_MODEL_DIR)
-    fit_series = []
-    for f in folders:
-        fc = FrameCache.build(f, None, progress=False)
-        fit_series += episode_series(fc, clm_in_contact(fc, clm))
+    mask = LabelMask(*LABEL_MASK)
+    read: dict[Path, list[dict[str, np.ndarray]]] = {}
+
+    def series_of(folder: Path) -> list[dict[str, np.ndarray]]:
+        """The folder's pushes as CLM series, read once however many roles it plays."""
+        if folder not in read:
+            fc = FrameCache.build(folder, None, progress=False)
+            read[folder] = episode_series(fc, clm_readings(fc, clm, mask))
+        return read[folder]
+
+    fit_series = [ep for f in folders for ep in series_of(f)]
     x, y = design(fit_series, args.horizon, args.memory, args.stride)
     h = args.horizon
     kernel_info: dict[str, Any] = {"kernel": args.kernel}
@@ -214,10 +202,7 @@ def main(argv: list[str] | None = None) -> int:
         theta = np.linalg.solve(xtx, x.T @ y)
         taps = theta[2 * h:]
     else:
-        kernel_series = []
-        for f in kernel_folders:
-            fc = FrameCache.build(f, None, progress=False)
-            kernel_series += episode_series(fc, clm_in_contact(fc, clm))
+        kernel_series = [ep for f in kernel_folders for ep in series_of(f)]
         xk, yk = design(kernel_series, h, args.memory, args.stride)
         delay, b, sse = fit_quadratic(xk, yk, h, args.memory, delays)
         taps = b * quadratic_shape(delay, args.memory)
@@ -233,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
     coef = {"alpha": theta[:h].tolist(), "c": theta[h:2 * h].tolist(), "h": taps.tolist()}
     step = np.cumsum(taps)
     vfc = FrameCache.build(args.val, None, progress=False, truth=args.truth_check)
-    val_series = episode_series(vfc, clm_in_contact(vfc, clm))
+    val_series = episode_series(vfc, clm_readings(vfc, clm, mask))
     r2 = r2_per_k(val_series, coef)
     print(f"fitted on {len(fit_series)} pushes ({len(y)} (t, k) pairs), scored on {len(val_series)}")
     print("| k | ms | alpha_k | c_k | step response to g u = 1 rad/s | R^2 on val (CLM) |")
@@ -247,8 +232,7 @@ def main(argv: list[str] | None = None) -> int:
                               "model": str(args.model or DEFAULT_MODEL_DIR), "r2_val_clm": r2,
                               **kernel_info, **coef}
     if args.truth_check:
-        truth = [dict(ep) for ep in episode_series(vfc, np.asarray(vfc.s_true, np.float64))]
-        r2t = r2_per_k(truth, coef)
+        r2t = r2_per_k(episode_series(vfc, np.asarray(vfc.s_true, np.float64)), coef)
         result["r2_val_truth"] = r2t
         print("R^2 against the sim's truth on val (evaluation only), k = 1 / 10 / 36: "
               f"{r2t[0]:.3f} / {r2t[min(9, h - 1)]:.3f} / {r2t[-1]:.3f}")

@@ -55,7 +55,11 @@ class Windows:
     refs: np.ndarray  # the no-contact reference row of each window's episode
     s: np.ndarray  # the stem location per cache row the targets are made of (NaN: unknown)
     source: str = ""
-    labelled: int = 0  # frames with a location (of len(s))
+
+    @property
+    def labelled(self) -> int:
+        """Frames with a location (of ``len(s)``)."""
+        return int(np.isfinite(self.s).sum())
 
 
 def windows_of(fc: Any, s: np.ndarray, context: int, horizon: int, stride: int, source: str) -> Windows:
@@ -92,18 +96,16 @@ def clm_readings(fc: Any, clm: Any, mask: LabelMask | None = None) -> np.ndarray
     from workstation.learning.train import clm_diffs
 
     out = np.full(len(fc.frames), np.nan, np.float64)
-    rows = np.arange(len(fc.frames))
-    refs = np.zeros(len(rows), int)
+    refs = np.zeros(len(fc.frames), int)
     for e in fc.episodes:
         refs[e.start:e.start + e.count] = e.reference
     mask = mask or LabelMask()
-    touching = image_contact(fc, top_fraction=mask.top_fraction, on_score=mask.on_score)
+    rows = np.flatnonzero(image_contact(fc, top_fraction=mask.top_fraction, on_score=mask.on_score))
     clm = clm.float().eval()
-    with torch.no_grad():
+    with torch.no_grad():  # the CLM reads only the frames the mask keeps
         for i in range(0, len(rows), 512):
             r = rows[i:i + 512]
             out[r] = clm(clm_diffs(fc, r, refs[r])).float().numpy()
-    out[~touching] = np.nan
     return out
 
 
@@ -118,7 +120,6 @@ def label_windows(data: Path, labels: str, clm: Any, context: int, horizon: int,
     fc = FrameCache.build(data, None, progress=False, truth=labels == "sim-truth")
     s = np.asarray(fc.s_true, np.float64) if labels == "sim-truth" else clm_readings(fc, clm, mask)
     w = windows_of(fc, s, context, horizon, stride, f"{data} ({labels})")
-    w.labelled = int(np.isfinite(s).sum())
     if not len(w.starts):
         raise ValueError(f"{data}: no window in contact with a known stem location ({labels} labels)")
     return w
