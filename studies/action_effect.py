@@ -35,28 +35,23 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from trial_args import check_repeats, parse_zones, refuse_evaluation_seed
+from trial_args import add_selection, check_rate, checked_selection
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--controller", choices=("open-loop", "pd", "dfpc", "dfpc-oracle"), default="pd",
                    help="what drives the trials (default pd)")
-    p.add_argument("--seed", type=int, default=101)
-    p.add_argument("--repeats", type=int, default=2, help="scenes a zone (default 2)")
-    p.add_argument("--zones", default="1,2,3")
+    add_selection(p, repeats=2)
     p.add_argument("--rate", type=float, default=0.5, help="R, the held residual yaw rate (rad/s)")
     p.add_argument("--horizon", type=int, default=10, help="frames rolled forward (default 10)")
     p.add_argument("--every", type=int, default=2, help="probe every N-th control step in contact")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
-    zones = parse_zones(p, args.zones)
-    check_repeats(p, args.repeats)
-    if not 0.0 < args.rate <= 1.0:
-        p.error("--rate must be in (0, 1] rad/s (the bridge's residual yaw limit is 1)")
+    zones = checked_selection(p, args)
+    check_rate(p, args.rate)
     if not 1 <= args.horizon <= 60:
         p.error("--horizon must be 1..60 frames")
-    refuse_evaluation_seed(p, args.seed)
     if args.every < 1:
         p.error("--every must be >= 1")
 

@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from trial_args import check_repeats, parse_zones, refuse_evaluation_seed
+from trial_args import add_selection, checked_selection
 
 from protocol.settings import ConfigError
 
@@ -71,22 +71,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--kp", required=True, help="comma-separated kp values")
     p.add_argument("--kd", required=True, help="comma-separated kd values")
     p.add_argument("--model", type=Path, default=None, help="model folder (default: the shipped one)")
-    p.add_argument("--seed", type=int, default=101)
-    p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--zones", default="1,2,3")
+    add_selection(p, repeats=5)
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--latency", default="measured",
                    help="latency applied in sim time, as `tfm-workstation experiment --latency` (default "
                         "measured: the controller's step benched on this machine at start)")
     args = p.parse_args(argv)
     kps, kds = _floats(args.kp, "kp", p), _floats(args.kd, "kd", p)
-    zones = parse_zones(p, args.zones)
-    check_repeats(p, args.repeats)
+    zones = checked_selection(p, args)
     if args.model is not None and not args.model.is_dir():
         p.error(f"--model {args.model}: not a folder")
     if len(kps) * len(kds) > 64:
         p.error("at most 64 settings a sweep")
-    refuse_evaluation_seed(p, args.seed)
     from workstation.experiment.latency import parse_latency
 
     try:

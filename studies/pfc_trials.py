@@ -49,8 +49,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from trial_args import check_repeats, parse_zones, refuse_evaluation_seed
-from turn_model import ABLATIONS, TurnForecast
+from trial_args import add_selection, checked_selection
+from turn_model import ABLATIONS, ControllerHistory, TurnForecast
 
 
 def _floats(text: str, name: str, p: argparse.ArgumentParser) -> list[float]:
@@ -76,27 +76,22 @@ def parabola_min(u: np.ndarray, j: np.ndarray) -> float:
     return float(np.clip(-b / (2 * a), x[0], x[2]))
 
 
-class LinearForecast:
+class LinearForecast(ControllerHistory):
     """The linear action-conditioned forecast of ``studies/action_model.py`` (rig signals
     only): e_k(u) = A_k + g u B_k, from s_t, the CLM's velocity and the turns commanded."""
 
     def __init__(self, coef: dict[str, Any], period_s: float) -> None:
-        self.period_s = period_s
+        super().__init__(period_s)
         self.alpha = np.asarray(coef["alpha"], float)
         self.c = np.asarray(coef["c"], float)
         self.h = np.asarray(coef["h"], float)
         self.step = np.cumsum(np.concatenate([self.h, np.zeros(max(0, len(self.alpha) - len(self.h)))]))
-        self.s: list[float] = []
-        self.gu: list[float] = []
-
-    def reset(self) -> None:
-        self.s, self.gu = [], []
 
     def errors(self, e_t: float, s_ref: float, sign: float) -> tuple[np.ndarray, np.ndarray] | None:
         """(A, B): e_k(u) = A_k + u B_k, k = 1..H, or None while s_{t-2} is not known."""
-        if len(self.s) < 3:
+        v = self.velocity()
+        if v is None:
             return None
-        v = (self.s[-1] - self.s[-3]) / (2 * self.period_s)
         horizon, memory = len(self.alpha), len(self.h)
         past = np.zeros(memory + horizon)  # past[j] = g u(t - 1 - j)
         n = min(len(self.gu), len(past))
@@ -113,9 +108,7 @@ class LinearForecast:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--seed", type=int, default=101)
-    p.add_argument("--repeats", type=int, default=5, help="scenes a zone (default 5)")
-    p.add_argument("--zones", default="1,2,3")
+    add_selection(p, repeats=5)
     p.add_argument("--horizon", type=int, default=36, help="frames rolled forward (default 36, 0.6 s)")
     p.add_argument("--points", default="18,27,36", help="coincidence points, frames ahead (default 18,27,36)")
     p.add_argument("--candidates", default="-1,-0.5,-0.25,0,0.25,0.5,1",
@@ -140,12 +133,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-oracle", action="store_true", help="leave the (slow) oracle-pfc row out")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
-    zones = parse_zones(p, args.zones)
+    zones = checked_selection(p, args)
     try:
         points = [int(k) for k in args.points.split(",")]
     except ValueError:
         p.error(f"--points: expected comma-separated frames, got {args.points!r}")
-    check_repeats(p, args.repeats)
     if not 1 <= args.horizon <= 90:
         p.error("--horizon must be 1..90 frames")
     if not points or not all(1 <= k <= args.horizon for k in points):
@@ -167,7 +159,6 @@ def main(argv: list[str] | None = None) -> int:
     baselines = [b for b in args.baselines.split(",") if b]
     if not set(baselines) <= {"open-loop", "pd", "dfpc", "dfpc-oracle"}:
         p.error("--baselines: rows of open-loop, pd, dfpc, dfpc-oracle")
-    refuse_evaluation_seed(p, args.seed)
 
     import torch
 
@@ -194,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
 
         name: str = "pfc"
         oracle: Any = None
-        learned: Any = None  # LinearForecast or turn_model.TurnForecast: .s, .gu, .reset(), .errors()
+        learned: Any = None  # a ControllerHistory with .errors(): LinearForecast or TurnForecast
         response: dict[int, np.ndarray] | None = None  # zone -> a fixed step response
         choices: int = field(default=0)
         _held: float = field(default=0.0)
@@ -286,17 +277,20 @@ def main(argv: list[str] | None = None) -> int:
     if coef is not None and max(points) > len(coef["alpha"]):
         p.error(f"--points must lie within the linear forecast's horizon ({len(coef['alpha'])})")
 
-    def swap(loop: Any, world: Any, motion: Any) -> None:
-        if swap.row == "linear-pfc":  # type: ignore[attr-defined]
-            loop.controller = PFC(loop.controller_config, learned=LinearForecast(coef or {}, period))
-            return
-        if swap.row == "turn-pfc":  # type: ignore[attr-defined]
-            loop.controller = PFC(loop.controller_config,
-                                  learned=TurnForecast(turn or {}, period, args.turn_ablation))
-            return
-        oracle = OracleForwardModel(world, motion, args.horizon, cfg.frame_rate_hz, None, cfg.robot_id)
-        loop.controller = PFC(loop.controller_config, oracle=oracle,
-                              response=step_response if swap.row == "oracle-step-pfc" else None)  # type: ignore[attr-defined]
+    def hook_for(row: str) -> Callable[[Any, Any, Any], None]:
+        """The loop hook that puts the row's PFC in the trial's loop."""
+
+        def swap(loop: Any, world: Any, motion: Any) -> None:
+            if row in ("linear-pfc", "turn-pfc"):
+                learned: ControllerHistory = (LinearForecast(coef or {}, period) if row == "linear-pfc"
+                                              else TurnForecast(turn or {}, period, args.turn_ablation))
+                loop.controller = PFC(loop.controller_config, learned=learned)
+                return
+            oracle = OracleForwardModel(world, motion, args.horizon, cfg.frame_rate_hz, None, cfg.robot_id)
+            loop.controller = PFC(loop.controller_config, oracle=oracle,
+                                  response=step_response if row == "oracle-step-pfc" else None)
+
+        return swap
 
     rows = [*baselines, *([] if args.no_oracle else ["oracle-pfc"]),
             *(["oracle-step-pfc"] if step_response is not None else []), *(["linear-pfc"] if coef else []),
@@ -307,9 +301,8 @@ def main(argv: list[str] | None = None) -> int:
     for sp in specs:
         for row in rows:
             pfc = row.endswith("-pfc")
-            swap.row = row  # type: ignore[attr-defined]
             r = run_trial(replace(sp, controller="pd" if pfc else row), cfg, stack,
-                          latency_ms=args.latency_ms, loop_hook=swap if pfc else None)
+                          latency_ms=args.latency_ms, loop_hook=hook_for(row) if pfc else None)
             out[row][(sp.zone, sp.repeat)] = (r.metrics.max_disp, float(r.metrics.slips))
         print(f"zone {sp.zone} scene {sp.repeat}: " + ", ".join(
             f"{row} {out[row][(sp.zone, sp.repeat)][0]:.3f}/{out[row][(sp.zone, sp.repeat)][1]:.0f}"

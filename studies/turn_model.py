@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from trial_args import check_repeats, parse_zones, refuse_evaluation_seed
+from trial_args import add_selection, checked_selection
 
 FEATURES = ("one", "e_t", "v_t", "s_ref - 0.5", "gu 0-6", "gu 6-18", "gu 18-36")
 BINS = ((0, 6), (6, 18), (18, 36))
@@ -56,15 +56,12 @@ def design_row(phi: np.ndarray, gu: float) -> np.ndarray:
 ABLATIONS = ("none", "fixed-gain", "no-drift")
 
 
-class TurnForecast:
-    """The fitted model in the loop: e_k(u) for a candidate u held from now (k = 1..H)."""
+class ControllerHistory:
+    """What a learned forecast keeps of the loop while in contact: the CLM's s_t per control
+    step (``s``) and the turns g u the controller commanded (``gu``), oldest first; the
+    controller appends to both and resets them when contact ends."""
 
-    def __init__(self, model: dict[str, Any], period_s: float, ablation: str = "none") -> None:
-        if ablation not in ABLATIONS:
-            raise ValueError(f"ablation must be one of {ABLATIONS}, got {ablation!r}")
-        self.w = np.asarray(model["weights"], float)  # (H, 2 * len(FEATURES))
-        self.mean_phi = np.asarray(model.get("mean_phi", np.zeros(len(FEATURES))), float)
-        self.ablation = ablation
+    def __init__(self, period_s: float) -> None:
         self.period_s = period_s
         self.s: list[float] = []
         self.gu: list[float] = []
@@ -72,11 +69,29 @@ class TurnForecast:
     def reset(self) -> None:
         self.s, self.gu = [], []
 
-    def errors(self, e_t: float, s_ref: float, sign: float) -> tuple[np.ndarray, np.ndarray] | None:
-        """(A, B): e_k(u) = A_k + u B_k, or None while s_{t-2} is not known."""
+    def velocity(self) -> float | None:
+        """The CLM's velocity (s_t - s_{t-2}) / 2T, or None while s_{t-2} is not known."""
         if len(self.s) < 3:
             return None
-        v = (self.s[-1] - self.s[-3]) / (2 * self.period_s)
+        return (self.s[-1] - self.s[-3]) / (2 * self.period_s)
+
+
+class TurnForecast(ControllerHistory):
+    """The fitted model in the loop: e_k(u) for a candidate u held from now (k = 1..H)."""
+
+    def __init__(self, model: dict[str, Any], period_s: float, ablation: str = "none") -> None:
+        if ablation not in ABLATIONS:
+            raise ValueError(f"ablation must be one of {ABLATIONS}, got {ablation!r}")
+        super().__init__(period_s)
+        self.w = np.asarray(model["weights"], float)  # (H, 2 * len(FEATURES))
+        self.mean_phi = np.asarray(model.get("mean_phi", np.zeros(len(FEATURES))), float)
+        self.ablation = ablation
+
+    def errors(self, e_t: float, s_ref: float, sign: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """(A, B): e_k(u) = A_k + u B_k, or None while s_{t-2} is not known."""
+        v = self.velocity()
+        if v is None:
+            return None
         phi = features(e_t, v, s_ref, self.gu)
         n = len(phi)
         drift = np.zeros(len(self.w)) if self.ablation == "no-drift" else self.w[:, :n] @ phi
@@ -84,7 +99,7 @@ class TurnForecast:
         return e_t + drift, sign * gain
 
 
-def record(args: argparse.Namespace, p: argparse.ArgumentParser) -> int:
+def record(args: argparse.Namespace, zones: list[int]) -> int:
     import torch
 
     from workstation.control.controllers import ControlInput, Controller, ControlOutput
@@ -107,47 +122,47 @@ def record(args: argparse.Namespace, p: argparse.ArgumentParser) -> int:
         pd: Any = None
         rng: Any = None
         scene: str = ""
-        s: list[float] = field(default_factory=list)
-        gu: list[float] = field(default_factory=list)
+        history: ControllerHistory = field(default_factory=lambda: ControllerHistory(period))
         pd_left: int = 0
-        held: list[Any] = field(default_factory=list)  # [sample, level, frames left]
+        sample: dict[str, Any] | None = None  # the hand-over being held, its labels still coming
+        level: float = 0.0  # its held g u
+        left: int = 0  # frames of it still to hold
 
         def step(self, inp: ControlInput) -> ControlOutput:
+            h = self.history
             if not inp.in_contact or inp.s_t is None or inp.s_ref is None:
-                if self.held:
-                    self.held[0][0]["after"] += [None] * self.held[0][2]
-                    self.held.clear()
-                self.s, self.gu = [], []
+                if self.sample is not None:
+                    self.sample["after"] += [None] * self.left
+                    self.sample = None
+                h.reset()
                 self.pd_left = int(self.rng.integers(4, 21))
                 out = self.pd.step(inp)
                 self._limiter.reset(inp.t_s)
                 return out
-            if self.held:
-                sample, level, left = self.held[0]
-                sample["after"].append(inp.s_t)
-                self.held[0][2] = left - 1
-                if left - 1 <= 0:
-                    self.held.clear()
+            if self.sample is not None:
+                self.sample["after"].append(inp.s_t)
+                self.left -= 1
+                if self.left <= 0:
+                    self.sample = None
                     self.pd_left = int(self.rng.integers(4, 21))
-            self.s.append(inp.s_t)
-            if not self.held and self.pd_left <= 0 and len(self.s) >= 3:
-                level = float(self.rng.uniform(-1.0, 1.0))
-                v = (self.s[-1] - self.s[-3]) / (2 * period)
-                sample = {"scene": self.scene, "e_t": inp.s_t - inp.s_ref, "v_t": v, "s_ref": inp.s_ref,
-                          "s_t": inp.s_t, "gu_history": self.gu[-36:], "gu": level, "after": []}
-                samples.append(sample)
-                self.held.append([sample, level, args.horizon])
-            if self.held:
-                raw = inp.sign * self.held[0][1]
+            h.s.append(inp.s_t)
+            v = h.velocity()
+            if self.sample is None and self.pd_left <= 0 and v is not None:
+                self.level = float(self.rng.uniform(-1.0, 1.0))
+                self.left = args.horizon
+                self.sample = {"scene": self.scene, "e_t": inp.s_t - inp.s_ref, "v_t": v, "s_ref": inp.s_ref,
+                               "s_t": inp.s_t, "gu_history": h.gu[-36:], "gu": self.level, "after": []}
+                samples.append(self.sample)
+            if self.sample is not None:
+                raw = inp.sign * self.level
                 self.pd.step(inp)  # keeps PD's derivative history for the hand-back
             else:
                 self.pd_left -= 1
                 raw = self.pd.step(inp).raw_rad_s
             action = self._limiter(raw, inp.t_s)
-            self.gu.append(inp.sign * action)
+            h.gu.append(inp.sign * action)
             return ControlOutput(action, raw, (inp.s_t - inp.s_ref,), True)
 
-    zones = parse_zones(p, args.zones)
     specs = plan_trials(args.seed, ["pd"], ["linear"], ["single"], zones, args.repeats)
     t0 = time.perf_counter()
     for i, sp in enumerate(specs):
@@ -220,9 +235,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("record", help="pushes with held turns, in the lockstep sim")
-    r.add_argument("--seed", type=int, required=True)
-    r.add_argument("--repeats", type=int, default=20, help="scenes a zone")
-    r.add_argument("--zones", default="1,2,3")
+    add_selection(r, repeats=20, seed=None)
     r.add_argument("--horizon", type=int, default=36, help="frames a turn is held")
     r.add_argument("--out", type=Path, required=True)
     f = sub.add_parser("fit", help="fit the forecast on recorded samples")
@@ -232,14 +245,12 @@ def main(argv: list[str] | None = None) -> int:
     f.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
     if args.command == "record":
-        parse_zones(p, args.zones)
-        check_repeats(p, args.repeats)
+        zones = checked_selection(p, args)
         if not 1 <= args.horizon <= 90:
             p.error("--horizon must be 1..90 frames")
-        refuse_evaluation_seed(p, args.seed)
         if args.seed == 101:
             p.error("--seed 101 is the tuning seed the controllers are scored on: record on another")
-        return record(args, p)
+        return record(args, zones)
     args.samples = [Path(s) for s in args.samples.split(",") if s]
     missing = [str(s) for s in args.samples if not s.is_file()]
     if not args.samples or missing:

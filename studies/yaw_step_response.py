@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from trial_args import check_repeats, parse_zones, refuse_evaluation_seed
+from trial_args import add_selection, check_rate, checked_selection
 
 
 def aligned(series: list[float | None], start: int, horizon: int) -> np.ndarray:
@@ -47,21 +47,16 @@ def aligned(series: list[float | None], start: int, horizon: int) -> np.ndarray:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--seed", type=int, default=101)
-    p.add_argument("--repeats", type=int, default=5, help="scenes a zone (default 5)")
-    p.add_argument("--zones", default="1,2,3")
+    add_selection(p, repeats=5)
     p.add_argument("--rate", type=float, default=0.5, help="R, the held residual yaw rate (rad/s)")
     p.add_argument("--at", type=int, default=6, help="frames after the declared contact the step starts")
     p.add_argument("--horizon", type=int, default=36, help="frames the step is held and read")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
-    zones = parse_zones(p, args.zones)
-    check_repeats(p, args.repeats)
-    if not 0.0 < args.rate <= 1.0:
-        p.error("--rate must be in (0, 1] rad/s (the bridge's residual yaw limit is 1)")
+    zones = checked_selection(p, args)
+    check_rate(p, args.rate)
     if not 1 <= args.horizon <= 90 or not 0 <= args.at <= 60:
         p.error("--horizon must be 1..90 frames, --at 0..60")
-    refuse_evaluation_seed(p, args.seed)
 
     import torch
 
