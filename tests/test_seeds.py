@@ -35,7 +35,7 @@ def test_the_committed_registry_holds_the_seeds_issue_19_asks_for() -> None:
 
 def test_tables_say_what_their_seed_is() -> None:
     # the second design's seeds carry their own date, the first design's the file's
-    assert load_registry().seeds("evaluation", "closed-loop") == (859296, 553472)
+    assert load_registry().seeds("evaluation", "closed-loop") == (316481, 859296, 553472)
     assert "registered evaluation seed (closed-loop, written 2026-12-18)" in status_note(859296)
     assert "registered evaluation seed (closed-loop, written 2026-12-17)" in status_note(553472)
     assert "NOT a registered evaluation seed" in status_note(7)
