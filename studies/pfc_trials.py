@@ -27,9 +27,10 @@ The same law runs on three other forecasts of e_k(u), each a row of its own: ``-
 (``oracle-step-pfc``) the oracle's uncorrected future plus u g times a fixed step response
 (``studies/action_effect.py`` or ``studies/yaw_step_response.py`` JSON; one file, or three for
 zones 1-3 picked by s_ref); ``--linear FILE`` (``linear-pfc``) the linear forecast of
-``studies/action_model.py``; ``--turn-model FILE`` (``turn-pfc``) the state-dependent turn model of
-``studies/turn_model.py``, learned from rig signals only (``--turn-ablation`` for its ablations).
-The last two read only what the controller has: its CLM readings and the turns it commanded.
+``studies/action_model.py``; ``--turn-model FOLDER`` (``turn-pfc``) the product's own PFC
+(workstation/control/pfc.py, ``kind = "pfc"`` or an ablation, ``--turn-ablation``) on that model
+folder's turn model (``tfm-workstation train turn``), with this script's settings. The last two
+read only what the controller has: its CLM readings and the turns it commanded.
 
 A design diagnostic: it refuses the evaluation seeds of workstation/experiment/seeds.toml. The
 oracle rows need the sim's truth, so they cannot ship; they bound what a learned
@@ -50,7 +51,9 @@ from typing import Any
 
 import numpy as np
 from trial_args import add_selection, checked_selection
-from turn_model import ABLATIONS, ControllerHistory, TurnForecast
+from turn_model import ControllerHistory
+
+from workstation.control.pfc import parabola_min
 
 
 def _floats(text: str, name: str, p: argparse.ArgumentParser) -> list[float]:
@@ -61,19 +64,6 @@ def _floats(text: str, name: str, p: argparse.ArgumentParser) -> list[float]:
     if not values or not all(math.isfinite(v) for v in values):
         p.error(f"--{name}: expected finite numbers, got {text!r}")
     return values
-
-
-def parabola_min(u: np.ndarray, j: np.ndarray) -> float:
-    """The grid's best u, moved to the vertex of the parabola through it and its two
-    neighbours when that is a minimum between them (the grid's ends are kept as they are)."""
-    i = int(np.argmin(j))
-    if i == 0 or i == len(u) - 1:
-        return float(u[i])
-    x, y = u[i - 1:i + 2], j[i - 1:i + 2]
-    a, b, _ = np.polyfit(x, y, 2)
-    if a <= 0:
-        return float(u[i])
-    return float(np.clip(-b / (2 * a), x[0], x[2]))
 
 
 class LinearForecast(ControllerHistory):
@@ -125,11 +115,12 @@ def main(argv: list[str] | None = None) -> int:
                    help="studies/action_effect.py --json FILE (or three, one per zone, comma-separated): "
                         "adds the row oracle-step-pfc, the oracle's uncorrected future plus that fixed step "
                         "response per rad/s (per zone: the one of the zone s_ref lies in)")
-    p.add_argument("--turn-model", type=Path, default=None,
-                   help="a forecast of the held turn (studies/turn_model.py fit --out): adds turn-pfc")
-    p.add_argument("--turn-ablation", choices=ABLATIONS, default="none",
-                   help="turn-pfc with the turn's gain at the fit's mean state for every state "
-                        "(fixed-gain) or with no drift forecast (no-drift)")
+    p.add_argument("--turn-model", type=Path, default=None, metavar="FOLDER",
+                   help="a model folder with a turn model (tfm-workstation train turn): adds turn-pfc, "
+                        "the product's PFC on it with this script's settings")
+    p.add_argument("--turn-ablation", choices=("pfc", "pfc-fixed-gain", "pfc-no-drift"), default="pfc",
+                   help="turn-pfc as the kind pfc, or its ablations: the turn's gain at the fit's mean "
+                        "state for every state (pfc-fixed-gain), no drift forecast (pfc-no-drift)")
     p.add_argument("--no-oracle", action="store_true", help="leave the (slow) oracle-pfc row out")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
@@ -152,8 +143,8 @@ def main(argv: list[str] | None = None) -> int:
     step_files = [Path(f) for f in (args.step or "").split(",") if f]
     if len(step_files) not in (0, 1, 3) or not all(f.is_file() for f in step_files):
         p.error(f"--step: one file or three (zones 1, 2, 3) that exist, got {args.step!r}")
-    if args.turn_model is not None and not args.turn_model.is_file():
-        p.error(f"--turn-model: {args.turn_model}: no such file")
+    if args.turn_model is not None and not (args.turn_model / "turn.json").is_file():
+        p.error(f"--turn-model: {args.turn_model}: not a model folder with a turn.json")
     if args.no_oracle and args.linear is None and args.step is None and args.turn_model is None:
         p.error("--no-oracle leaves no PFC row: give --linear, --step or --turn-model FILE")
     baselines = [b for b in args.baselines.split(",") if b]
@@ -163,7 +154,8 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from workstation.control.controllers import ControlInput, Controller, ControlOutput
-    from workstation.control.stack import load_models, load_stack
+    from workstation.control.pfc import make_pfc
+    from workstation.control.stack import load_models, load_stack, load_turn
     from workstation.experiment.analysis import standard_error
     from workstation.experiment.config import ExperimentConfig
     from workstation.experiment.oracle import OracleForwardModel
@@ -185,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
 
         name: str = "pfc"
         oracle: Any = None
-        learned: Any = None  # a ControllerHistory with .errors(): LinearForecast or TurnForecast
+        learned: Any = None  # a LinearForecast
         response: dict[int, np.ndarray] | None = None  # zone -> a fixed step response
         choices: int = field(default=0)
         _held: float = field(default=0.0)
@@ -271,9 +263,9 @@ def main(argv: list[str] | None = None) -> int:
         step_response = {z: responses[0 if len(responses) == 1 else z - 1] for z in (1, 2, 3)}
 
     coef = json.loads(args.linear.read_text()) if args.linear else None
-    turn = json.loads(args.turn_model.read_text()) if args.turn_model else None
-    if turn is not None and max(points) > int(turn["horizon"]):
-        p.error(f"--points must lie within the turn model's horizon ({turn['horizon']})")
+    turn = load_turn(args.turn_model) if args.turn_model else None
+    if turn is not None and max(points) > turn.horizon:
+        p.error(f"--points must lie within the turn model's horizon ({turn.horizon})")
     if coef is not None and max(points) > len(coef["alpha"]):
         p.error(f"--points must lie within the linear forecast's horizon ({len(coef['alpha'])})")
 
@@ -281,10 +273,14 @@ def main(argv: list[str] | None = None) -> int:
         """The loop hook that puts the row's PFC in the trial's loop."""
 
         def swap(loop: Any, world: Any, motion: Any) -> None:
-            if row in ("linear-pfc", "turn-pfc"):
-                learned: ControllerHistory = (LinearForecast(coef or {}, period) if row == "linear-pfc"
-                                              else TurnForecast(turn or {}, period, args.turn_ablation))
-                loop.controller = PFC(loop.controller_config, learned=learned)
+            if row == "turn-pfc":
+                loop.controller = make_pfc(replace(
+                    loop.controller_config, kind=args.turn_ablation, pfc_candidates=tuple(grid.tolist()),
+                    pfc_points=tuple(points), pfc_tau_s=args.tau, pfc_rate_weight=args.rate_weight,
+                    pfc_every=args.every), turn)
+                return
+            if row == "linear-pfc":
+                loop.controller = PFC(loop.controller_config, learned=LinearForecast(coef or {}, period))
                 return
             oracle = OracleForwardModel(world, motion, args.horizon, cfg.frame_rate_hz, None, cfg.robot_id)
             loop.controller = PFC(loop.controller_config, oracle=oracle,

@@ -4,7 +4,6 @@ the pair localiser through its own module rather than each other's private funct
 from __future__ import annotations
 
 import importlib
-import json
 import sys
 from pathlib import Path
 from types import ModuleType
@@ -168,15 +167,6 @@ def test_pfc_trials_refuses_bad_settings_and_the_evaluation_seeds(capsys: Captur
         assert exc.value.code == 2 and what in capsys.readouterr().err, argv
 
 
-def test_pfc_trials_refines_the_best_candidate_to_the_parabola_s_vertex() -> None:
-    study = _script("pfc_trials")
-    u = np.array([-1.0, -0.5, 0.0, 0.5, 1.0])
-    assert study.parabola_min(u, (u - 0.2) ** 2) == pytest.approx(0.2)
-    assert study.parabola_min(u, (u + 3.0) ** 2) == -1.0  # the grid's end is kept
-    assert study.parabola_min(u, np.array([3.0, 2.0, 1.0, 1.0, 2.0])) == pytest.approx(0.25)
-
-
-
 def test_action_model_recovers_a_known_linear_response_and_the_forecast_rolls_it_forward() -> None:
     """A synthetic stem that drifts at a constant rate and answers the turn g u through a known
     impulse response: the FIR fit recovers it exactly, and pfc_trials' LinearForecast, fed the
@@ -239,45 +229,14 @@ def test_the_quadratic_kernel_s_step_response_is_zero_until_its_delay_then_a_par
     assert np.allclose(step[:4], 0.0) and np.allclose(step[4:], (np.arange(5, 11) - 4) ** 2)
 
 
-def test_the_turn_model_fits_a_state_dependent_gain_and_forecasts_with_it(tmp_path: Path) -> None:
-    """Samples made by a known model (the drift and the turn's gain linear in the state): `fit`
-    recovers it, and TurnForecast, given the same state, predicts e_k(u) = e_t + drift + u g gain."""
-    tm = _script("turn_model")
-    rng = np.random.default_rng(1)
-    horizon, n = 4, len(tm.FEATURES)
-    w_true = rng.normal(0.0, 0.01, (horizon, 2 * n))
-    samples = []
-    for i in range(120):
-        e_t, v_t = rng.normal(0, 0.05), rng.normal(0, 0.1)
-        s_ref, gu = rng.uniform(0.2, 0.8), rng.uniform(-1, 1)
-        history = list(rng.normal(0, 0.5, 36))
-        row = tm.design_row(tm.features(e_t, v_t, s_ref, history), gu)
-        s_t = 0.5
-        samples.append({"scene": str(i % 12), "e_t": e_t, "v_t": v_t, "s_ref": s_ref, "s_t": s_t,
-                        "gu_history": history, "gu": gu, "after": list(s_t + w_true @ row)})
-    (tmp_path / "s.json").write_text(json.dumps({"seed": 11, "horizon": horizon, "samples": samples}))
-    assert tm.main(["fit", "--samples", str(tmp_path / "s.json"), "--out", str(tmp_path / "m.json"),
-                    "--ridge", "0"]) == 0
-    model = json.loads((tmp_path / "m.json").read_text())
-    assert np.allclose(model["weights"], w_true, atol=1e-9) and min(model["r2_left_out"]) > 0.999999
-
-    forecast = tm.TurnForecast(model, 1.0 / 60.0)
-    forecast.s, forecast.gu = [0.40, 0.41, 0.43], [0.1, -0.2, 0.3]
-    v = (0.43 - 0.40) / (2 / 60.0)
-    a, b = forecast.errors(0.03, 0.40, -1.0)
-    phi = tm.features(0.03, v, 0.40, [0.1, -0.2, 0.3])
-    for u in (-0.5, 0.8):  # the command u, g = -1: the model's input is g u
-        assert np.allclose(a + u * b, 0.03 + w_true @ tm.design_row(phi, -u), atol=1e-12)
-
-
-def test_turn_model_refuses_the_tuning_and_evaluation_seeds_and_missing_samples(tmp_path: Path,
+def test_turn_model_refuses_the_tuning_and_evaluation_seeds_and_bad_levels(tmp_path: Path,
                                                                                 capsys: Capture) -> None:
     tm = _script("turn_model")
     for argv, what in ((["record", "--seed", "101", "--out", str(tmp_path / "x")], "tuning seed"),
                        (["record", "--seed", "859296", "--out", str(tmp_path / "x")], "evaluation seed"),
                        (["record", "--seed", "11", "--zones", "5", "--out", str(tmp_path / "x")], "--zones"),
-                       (["fit", "--samples", str(tmp_path / "nope.json"), "--out", str(tmp_path / "m")],
-                        "no such file")):
+                       (["record", "--seed", "11", "--max-level", "2", "--out", str(tmp_path / "x")],
+                        "--max-level")):
         with pytest.raises(SystemExit) as exc:
             tm.main(argv)
         assert exc.value.code == 2 and what in capsys.readouterr().err, argv

@@ -32,7 +32,8 @@ log = logging.getLogger(__name__)
 
 # The rows (workstation/experiment/results.py CONTROLLERS; docs/experiments.md, "Rows").
 CONTROLLER_CHOICES = ("open-loop", "pd", "dfpc", "pd-rate", "dfpc-rate", "dfpc-pred", "dfpc-tfm",
-                      "dfpc-oracle", "pd-rate-oracle", "dfpc-rate-oracle", "dfpc-pred-oracle")
+                      "dfpc-oracle", "pd-rate-oracle", "dfpc-rate-oracle", "dfpc-pred-oracle",
+                      "pfc", "pfc-fixed-gain", "pfc-no-drift")
 
 
 def _csv(choices: tuple[str, ...]) -> Any:
@@ -80,7 +81,7 @@ def add_parser(sub: Any) -> None:
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--controllers", type=_csv(CONTROLLER_CHOICES),
                    help="comma-separated rows (default open-loop,pd,dfpc,pd-rate,dfpc-rate,dfpc-pred,"
-                        "dfpc-tfm,dfpc-oracle; --quick: open-loop,pd,dfpc)")
+                        "dfpc-tfm,dfpc-oracle,pfc,pfc-fixed-gain,pfc-no-drift; --quick: open-loop,pd,dfpc)")
     p.add_argument("--trajectories", type=_csv(("linear", "circular")), help="default linear,circular")
     p.add_argument("--scenes", type=_csv(("single", "cluster")), help="default single,cluster")
     p.add_argument("--zones", type=_zones, help="initial contact zones (default 1,2,3)")

@@ -52,7 +52,7 @@ EXAMPLE = ("tfm-workstation run --controller pd --clock sim --duration-s 30 --pu
 def add_parser(subparsers: Any) -> None:
     p = subparsers.add_parser("run", help="live controller: sync, predict, localise, command",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--controller", choices=("open-loop", "pd", "dfpc"),
+    p.add_argument("--controller", choices=("open-loop", "pd", "dfpc", "pfc"),
                    help="control law (default: [controller] kind, else dfpc)")
     p.add_argument("--model", type=model_folder, default=None,
                    help="model folder (TFM + CLM + scalers) or shipped name (default, small-tfm); without "
@@ -122,7 +122,8 @@ def _stack(args: argparse.Namespace) -> tuple[ControlStack, ControlLoop] | int:
         log.info("models from %s (%s, %s), digest %s", models.path, models.backend, models.precision,
                  getattr(bundle, "digest", "") or "none")
     except ModelMissing as exc:
-        need = {"dfpc": "d-FPC needs a trained TFM and CLM", "pd": "PD needs a CLM to locate the stem"}
+        need = {"dfpc": "d-FPC needs a trained TFM and CLM", "pd": "PD needs a CLM to locate the stem",
+                "pfc": "PFC needs a CLM and a turn model"}
         if kind in need:
             print(f"tfm-workstation run: {need[kind]}: {exc}. Train one (tfm-workstation train "
                   f"{'tfm|clm' if kind == 'dfpc' else 'clm'} ... --out DIR) and pass --model DIR.",

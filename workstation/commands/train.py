@@ -10,6 +10,9 @@
     # the pushes labelled by that CLM's readings, plus the calibration set's slides
     tfm-workstation train drift --data data/sim-mix --val data/sim-eval-closed --out runs/m1 \
         --calibration data/rig-calib --steps 3000
+    # the turn model the PFC plans with (workstation/control/pfc.py), from pushes that held random
+    # turns (studies/turn_model.py record), into a folder with a TFM and CLM
+    tfm-workstation train turn --samples runs/turns-11.json,runs/turns-12.json --out runs/m1
 
 Uses a GPU when torch sees one (``--device auto``), else the CPU; ``--bf16``
 turns on bf16 autocast (about 3x faster on a CPU with AMX). No training reads the
@@ -36,9 +39,13 @@ EXAMPLE = "tfm-workstation train clm --data data/sim-calib --out runs/m1 --epoch
 
 
 def add_parser(subparsers: Any) -> None:
-    p = subparsers.add_parser("train", help="train the TFM, the CLM or the drift head", description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("model", choices=("tfm", "clm", "drift"))
+    p = subparsers.add_parser("train", help="train the TFM, the CLM, the drift head or the turn model",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("model", choices=("tfm", "clm", "drift", "turn"))
+    p.add_argument("--samples", default=None, metavar="FILE,FILE",
+                   help="turn: comma-separated hand-over samples (studies/turn_model.py record)")
+    p.add_argument("--ridge", type=float, default=1e-6,
+                   help="turn: ridge of the least squares (default 1e-6)")
     p.add_argument("--val", type=Path, help="drift: the episodes it is scored on (not --data)")
     p.add_argument("--steps", type=int, default=3000,
                    help="drift: Adam steps (default 3000); it samples windows at random, so it counts "
@@ -59,7 +66,7 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--calibration", type=Path, metavar="DIR",
                    help="drift: add this calibration set (tfm-workstation calibrate) by its rig labels: "
                         "its slides at known speeds and its held presses")
-    p.add_argument("--data", type=Path, required=True, help="dataset folder of episodes")
+    p.add_argument("--data", type=Path, help="dataset folder of episodes (tfm, clm, drift)")
     p.add_argument("--out", type=Path, required=True, help="model folder to write (created if needed)")
     p.add_argument("--epochs", type=int, default=10, help="total epochs (default 10)")
     p.add_argument("--batch-size", type=int, default=None, help="default 8 (drift: 64)")
@@ -67,7 +74,8 @@ def add_parser(subparsers: Any) -> None:
                    help="Adam learning rate (default 1e-4, thesis; drift: 1e-3)")
     p.add_argument("--clip-norm", type=float, default=1.0, help="gradient-norm clip (default 1)")
     p.add_argument("--seed", type=int, default=0, help="split / init / shuffle seed (default 0)")
-    p.add_argument("--val-fraction", type=float, default=0.1, help="held-out share (default 0.1)")
+    p.add_argument("--val-fraction", type=float, default=None,
+                   help="held-out share (default 0.1; turn: of the scenes, default 0.2)")
     p.add_argument("--stride", type=int, default=4, help="TFM: frames between window starts (default 4)")
     p.add_argument("--contact-only", action="store_true", help="TFM: windows with contact only")
     p.add_argument("--max-train-windows", type=int, default=0, help="TFM: cap per epoch (0: all)")
@@ -117,13 +125,20 @@ def run(args: argparse.Namespace) -> int:
     from workstation.data.episode import EpisodeError
     from workstation.learning.train import TrainConfig, train
 
+    if args.model == "turn":
+        return _run_turn(args)
+    if args.samples is not None:
+        raise ConfigError(f"train {args.model}: --samples is for train turn")
+    if args.data is None:
+        raise ConfigError(f"train {args.model}: --data FOLDER is required")
     if args.model == "drift":
         return _run_drift(args)
     try:
         cfg = TrainConfig(model=args.model, epochs=args.epochs,
                           batch_size=8 if args.batch_size is None else args.batch_size,
                           lr=1e-4 if args.lr is None else args.lr,
-                          clip_norm=args.clip_norm, seed=args.seed, val_fraction=args.val_fraction,
+                          clip_norm=args.clip_norm, seed=args.seed,
+                          val_fraction=0.1 if args.val_fraction is None else args.val_fraction,
                           stride=args.stride, contact_only=args.contact_only,
                           max_train_windows=args.max_train_windows, max_val_windows=args.max_val_windows,
                           identity_skip_init=not args.no_identity_init, output=args.output,
@@ -181,4 +196,37 @@ def _run_drift(args: argparse.Namespace) -> int:
     except (EpisodeError, ModelFolderError, ValueError) as exc:
         raise ConfigError(f"train drift: {exc}") from None
     print(json.dumps({"model": "drift", "out": str(args.out), **record}))
+    return 0
+
+
+def _run_turn(args: argparse.Namespace) -> int:
+    """Fit the turn model on ``--samples`` and sign it into the model folder ``--out``."""
+    from protocol.settings import ConfigError
+    from workstation.learning.turn import SamplesError, fit_turn, load_samples
+    from workstation.models.folder import MANIFEST, ModelFolderError, load_model_folder, save_model_folder
+
+    if args.data is not None:
+        raise ConfigError("train turn: it fits on --samples FILE,FILE, not --data")
+    paths = [Path(s) for s in (args.samples or "").split(",") if s]
+    if not paths:
+        raise ConfigError("train turn: --samples FILE,FILE is required (studies/turn_model.py record)")
+    val_fraction = 0.2 if args.val_fraction is None else args.val_fraction
+    try:
+        load_model_folder(args.out)  # a folder with the TFM and CLM whose readings labelled the samples
+        samples = load_samples(paths)
+        model, report = fit_turn(samples, ridge=args.ridge, val_fraction=val_fraction, seed=args.seed)
+        manifest = json.loads((args.out / MANIFEST).read_text())
+        meta = dict(manifest.get("meta") or {})
+        meta["turn"] = {k: v for k, v in report.items() if k not in ("r2_left_out", "gain_at_mean_state")}
+        meta["turn"]["command"] = (f"tfm-workstation train turn --samples {args.samples} --ridge "
+                                   f"{args.ridge:g} --val-fraction {val_fraction:g} --seed {args.seed}")
+        meta["turn"]["recorded_with"] = "studies/turn_model.py record --seed SEED --repeats REPEATS"
+        save_model_folder(args.out, meta=meta, turn_json=model.to_json())
+    except (ModelFolderError, SamplesError, ValueError) as exc:
+        raise ConfigError(f"train turn: {exc}") from None
+    r2 = report["r2_left_out"]
+    print(json.dumps({"model": "turn", "out": str(args.out), "samples": report["samples"],
+                      "scenes": report["scenes"], "horizon": report["horizon"],
+                      "residual": report["residual"],
+                      "r2_left_out_at": {str(k): r2[k - 1] for k in (10, 18, 27, 36) if k <= len(r2)}}))
     return 0

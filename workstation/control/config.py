@@ -13,7 +13,12 @@ from protocol.settings import from_table, load_toml, section
 # The ablations of d-FPC (docs/experiments.md, "Ablations"): each reads the same s_hat predictor
 # as d-FPC and keeps one part of what it makes of it (workstation/control/controllers.py).
 ABLATIONS = ("pd-rate", "dfpc-rate", "dfpc-pred")
-CONTROLLERS = ("open-loop", "pd", "dfpc", *ABLATIONS)
+# Predictive functional control on the folder's turn model (workstation/control/pfc.py), and its
+# ablations: kind -> what the law keeps of the model (all of it; the turn's gain at the fit's mean
+# state for every state; no drift forecast).
+PFC_ABLATIONS = {"pfc": "none", "pfc-fixed-gain": "fixed-gain", "pfc-no-drift": "no-drift"}
+PFC_KINDS = tuple(PFC_ABLATIONS)
+CONTROLLERS = ("open-loop", "pd", "dfpc", *ABLATIONS, *PFC_KINDS)
 PREDICTING = ("dfpc", *ABLATIONS)  # the laws that read s_hat
 REFERENCES = ("current", "first-contact")
 DERIVATIVES = ("auto", "time", "horizon")
@@ -31,7 +36,7 @@ def _gains(values: tuple[float, ...], name: str) -> None:
 class ControllerConfig:
     """Gains and limits of the residual yaw-rate controllers (thesis eq. 4.1-4.2, section 4.5)."""
 
-    kind: str = "dfpc"  # open-loop | pd | dfpc, or an ablation of d-FPC (ABLATIONS)
+    kind: str = "dfpc"  # open-loop | pd | dfpc | pfc, or an ablation (ABLATIONS, PFC_KINDS)
     # d-FPC: one gain per horizon step i = 1..h; a single value is used for every step.
     dfpc_kp: tuple[float, ...] = (0.5,)  # rad/s per unit of s, per horizon step
     dfpc_kd: tuple[float, ...] = (0.005,)  # rad per unit of s, per horizon step
@@ -59,6 +64,15 @@ class ControllerConfig:
     # s_t is the CLM's reading of the mean of the last n frames (1: the frame alone; at most the
     # TFM's context): the camera's noise averages down, for a lag of (n - 1) / 2 frames
     clm_frames: int = 1
+    # PFC (workstation/control/pfc.py): the residual rates it tries (rad/s of g A; the command is
+    # then saturated at max_rate_rad_s like every law's), the frames ahead where the predicted
+    # error meets the reference trajectory, its time constant, the weight of a predicted slide,
+    # and how often it plans (control steps; the choice is held between).
+    pfc_candidates: tuple[float, ...] = (-1.0, -0.5, -0.25, 0.0, 0.25, 0.5, 1.0)
+    pfc_points: tuple[int, ...] = (18, 27, 36)
+    pfc_tau_s: float = 0.2
+    pfc_rate_weight: float = 10.0
+    pfc_every: int = 2
 
     def __post_init__(self) -> None:
         if self.kind not in CONTROLLERS:
@@ -80,6 +94,17 @@ class ControllerConfig:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if not isinstance(self.clm_frames, int) or self.clm_frames < 1:
             raise ValueError(f"clm_frames must be an integer >= 1, got {self.clm_frames!r}")
+        c = self.pfc_candidates
+        if len(c) < 3 or 0.0 not in c or len(set(c)) != len(c) or not all(math.isfinite(u) for u in c):
+            raise ValueError(f"pfc_candidates: at least 3 distinct finite rates, 0 among them, got {c}")
+        if not self.pfc_points or not all(isinstance(k, int) and k >= 1 for k in self.pfc_points) \
+                or list(self.pfc_points) != sorted(set(self.pfc_points)):
+            raise ValueError(f"pfc_points must be increasing frame counts >= 1, got {self.pfc_points}")
+        if not (self.pfc_tau_s > 0 and math.isfinite(self.pfc_tau_s)) or not (
+                self.pfc_rate_weight >= 0 and math.isfinite(self.pfc_rate_weight)):
+            raise ValueError("pfc_tau_s must be > 0 and pfc_rate_weight >= 0, both finite")
+        if not isinstance(self.pfc_every, int) or self.pfc_every < 1:
+            raise ValueError(f"pfc_every must be an integer >= 1, got {self.pfc_every!r}")
         if self.stem_shift_sign not in (-1, 0, 1):
             raise ValueError(f"stem_shift_sign must be -1, 0 or 1, got {self.stem_shift_sign}")
 

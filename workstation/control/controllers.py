@@ -1,4 +1,5 @@
-"""The three residual yaw-rate controllers: open loop, reactive PD, d-FPC; and d-FPC's ablations.
+"""The three residual yaw-rate controllers: open loop, reactive PD, d-FPC; and d-FPC's ablations
+(the fourth, PFC on the folder's turn model, is workstation/control/pfc.py).
 
 Every controller maps one :class:`ControlInput` (the stem location now, the
 reference, the predicted locations over the horizon) to a residual yaw rate
@@ -18,12 +19,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
 
-from workstation.control.config import RESOLVED_DERIVATIVES, ControllerConfig
+from workstation.control.config import PFC_KINDS, RESOLVED_DERIVATIVES, ControllerConfig
 from workstation.geometry import quat_to_matrix
+
+if TYPE_CHECKING:
+    from workstation.control.pfc import TurnModel
 
 F64 = npt.NDArray[np.float64]
 
@@ -292,5 +297,10 @@ _LAWS: dict[str, type[Controller]] = {"pd": PD, "dfpc": DFPC, "pd-rate": PDRate,
                                       "dfpc-pred": PredictionOnly}
 
 
-def make_controller(config: ControllerConfig) -> Controller:
+def make_controller(config: ControllerConfig, turn: TurnModel | None = None) -> Controller:
+    """The law of ``config.kind``; the pfc kinds plan with ``turn``, the folder's turn model."""
+    if config.kind in PFC_KINDS:
+        from workstation.control.pfc import make_pfc
+
+        return make_pfc(config, turn)
     return _LAWS.get(config.kind, OpenLoop)(config)

@@ -17,7 +17,7 @@ from __future__ import annotations
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Literal, Protocol
+from typing import TYPE_CHECKING, Literal, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -34,6 +34,9 @@ from workstation.control.controllers import (
 )
 from workstation.control.planning import planned_poses
 from workstation.geometry import euler_zyx_to_quat
+
+if TYPE_CHECKING:
+    from workstation.control.pfc import TurnModel
 
 F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]
@@ -146,6 +149,7 @@ class ControlLoop:
     locator: Locator | None = None
     s_hat_predictor: SHatPredictor | None = None
     loop_config: LoopConfig = field(default_factory=LoopConfig)
+    turn_model: TurnModel | None = None  # what the pfc kinds plan with (the folder's turn.json)
     controller: Controller = field(init=False)
     contact: ContactTracker = field(init=False)
     s_ref: float | None = field(init=False, default=None)
@@ -157,7 +161,7 @@ class ControlLoop:
     _periods: deque[float] = field(init=False)
 
     def __post_init__(self) -> None:
-        self.controller = make_controller(self.controller_config)
+        self.controller = make_controller(self.controller_config, self.turn_model)
         self.contact = ContactTracker(self.contact_config)
         self._history = deque(maxlen=self.loop_config.context)
         if self.controller_config.clm_frames > self.loop_config.context:

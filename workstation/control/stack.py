@@ -33,6 +33,7 @@ import numpy.typing as npt
 from protocol.images import frame_image
 from protocol.messages import RobotState, TactileFrame, YawCommand
 from workstation.control.config import (
+    PFC_KINDS,
     PREDICTING,
     RESOLVED_S_HAT_SOURCES,
     ContactConfig,
@@ -54,6 +55,7 @@ from workstation.models import DEFAULT_MODEL_DIR
 from workstation.models.preprocess import MODEL_IMAGE_SIZE, to_model_image
 
 if TYPE_CHECKING:
+    from workstation.control.pfc import TurnModel
     from workstation.models.folder import ModelBundle
 
 F32 = npt.NDArray[np.float32]
@@ -126,6 +128,7 @@ class Models:
     context: int
     horizon: int
     path: Path | None = None  # the folder; None for in-memory weights (bench's random ones)
+    turn: TurnModel | None = None  # the PFC's turn model (the folder's turn.json), when it has one
 
     @property
     def backend(self) -> str:
@@ -165,10 +168,26 @@ def load_models(model_dir: Path | None = None, backend: str = "auto", threads: i
                                               cache_dir=cache_dir))
 
 
+def load_turn(folder: Path) -> TurnModel | None:
+    """The folder's turn model (signed in its manifest), or None when it has none; a bad one is a
+    ModelFolderError naming the file."""
+    from workstation.control.pfc import TurnModel, TurnModelError
+    from workstation.models.folder import ModelFolderError, turn_model_path
+
+    path = turn_model_path(folder)
+    if path is None:
+        return None
+    try:
+        return TurnModel.load(path)
+    except TurnModelError as exc:
+        raise ModelFolderError(str(exc)) from None
+
+
 def models_from(bundle: ModelBundle, predictor: ModelPredictor) -> Models:
     """:class:`Models` for a loaded bundle and the predictor made for it."""
     return Models(predictor=predictor, scaler=bundle.scaler, has_drift=bundle.drift is not None,
-                  context=bundle.tfm_config.context, horizon=bundle.tfm_config.horizon, path=bundle.path)
+                  context=bundle.tfm_config.context, horizon=bundle.tfm_config.horizon, path=bundle.path,
+                  turn=load_turn(bundle.path) if bundle.path is not None else None)
 
 
 def folder_gains(model_dir: Path | None) -> Path | None:
@@ -237,8 +256,12 @@ class ControlStack:
             raise ValueError(f"{config.kind} needs a model folder (TFM + CLM) or another forward model")
         if config.kind != "open-loop" and locator is None:
             raise ValueError(f"{config.kind} needs the CLM of a model folder for s_t")
+        turn = self.models.turn if self.models is not None else None
+        if config.kind in PFC_KINDS and turn is None:
+            raise ValueError(f"{config.kind} needs a model folder with a turn model "
+                             "(train one: tfm-workstation train turn)")
         return ControlLoop(config, self.contact, locator=locator, s_hat_predictor=s_hat,
-                           loop_config=self.loop_config)
+                           loop_config=self.loop_config, turn_model=turn)
 
 
 def thesis_chain(stack: ControlStack) -> ControlStack:

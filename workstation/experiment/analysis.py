@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from workstation.experiment.metrics import standard_error, trial_metrics
-from workstation.experiment.results import CONTROLLERS, THESIS_CHAIN, TrialResult
+from workstation.experiment.results import CONTROLLERS, PFC_ROWS, THESIS_CHAIN, TrialResult
 
 GAMMAS = (0.05, 0.1, 0.2, 0.3)  # /s; 0.1 is the project's gamma (metrics.GAMMA_PER_S)
 Metric = Callable[[TrialResult], float]
@@ -48,17 +48,22 @@ def present(results: Iterable[TrialResult]) -> list[str]:
 
 def comparisons(controllers: Sequence[str]) -> list[tuple[str, str]]:
     """The pairs every table shows: PD against open loop, d-FPC against PD, d-FPC against
-    every other row (its ablations, the thesis's chain, the oracle), and the thesis's chain
-    against PD (the chain may run on its own folder, in a run of its own beside PD)."""
+    every other row (its ablations, the thesis's chain, the oracle), the thesis's chain
+    against PD (the chain may run on its own folder, in a run of its own beside PD), and PFC
+    against PD, d-FPC and its own ablations."""
     out = []
     if "pd" in controllers and "open-loop" in controllers:
         out.append(("pd", "open-loop"))
     if "dfpc" in controllers:
-        out += [("dfpc", c) for c in controllers if c not in ("dfpc", "open-loop")]
+        out += [("dfpc", c) for c in controllers if c not in ("dfpc", "open-loop") and c not in PFC_ROWS]
         if "pd" not in controllers and "open-loop" in controllers:
             out.append(("dfpc", "open-loop"))
     if THESIS_CHAIN in controllers and "pd" in controllers:
         out.append((THESIS_CHAIN, "pd"))
+    if "pfc" in controllers:
+        out += [("pfc", c) for c in ("pd", "dfpc", "pfc-fixed-gain", "pfc-no-drift") if c in controllers]
+        if "pd" not in controllers and "open-loop" in controllers:
+            out.append(("pfc", "open-loop"))
     return out
 
 

@@ -31,8 +31,9 @@ class Selection:
     repeats: int
 
 
-# Every table with its ablation, thesis-chain and oracle rows, 20 scenes a cell (issue 19).
-FULL = Selection(("open-loop", "pd", "dfpc", "pd-rate", "dfpc-rate", "dfpc-pred", "dfpc-tfm", "dfpc-oracle"),
+# Every table with its ablation, thesis-chain, oracle and PFC rows, 20 scenes a cell (issue 19).
+FULL = Selection(("open-loop", "pd", "dfpc", "pd-rate", "dfpc-rate", "dfpc-pred", "dfpc-tfm", "dfpc-oracle",
+                  "pfc", "pfc-fixed-gain", "pfc-no-drift"),
                  ("linear", "circular"), ("single", "cluster"), (1, 2, 3), 20)
 # The headline: Table 6.1's single stem, linear push, every row, 20 scenes a zone.
 HEADLINE = Selection(FULL.controllers, ("linear",), ("single",), (1, 2, 3), 20)

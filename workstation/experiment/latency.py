@@ -9,7 +9,8 @@ In the lockstep sim a command takes effect ``latency`` of sim time after its fra
   (``workstation.bench.synthetic_jpeg_stream``), the median of the steps in contact after a
   warm-up. The rows that run the folder's predictor (d-FPC and its ablations, and the oracle rows,
   so that they differ from d-FPC's by the forward model alone) take d-FPC's figure; the thesis's
-  chain is measured on its own (TFM rollout + CLM), PD on its own (the CLM), open loop is 0.
+  chain is measured on its own (TFM rollout + CLM), PD on its own (the CLM), PFC and its
+  ablations on PFC's (the CLM and the plan on the turn model), open loop is 0.
 - ``fixed:MS`` (every closed-loop row) or ``fixed:pd=1,dfpc=18.5`` (per row or per group:
   ``pd``, ``dfpc``, ``dfpc-tfm``; each row takes its own name, else its group's): figures given,
   for runs that must give the same bytes on any machine.
@@ -40,10 +41,11 @@ TIMED_STEPS = 30  # steps in contact timed per controller
 
 
 def measure_group(controller: str) -> str:
-    """Which measured step a row takes: none (open loop), pd, dfpc-tfm, else dfpc."""
+    """Which measured step a row takes: none (open loop), pd, dfpc-tfm, pfc (its ablations too),
+    else dfpc."""
     if controller in ("open-loop", "pd", "dfpc-tfm"):
         return controller
-    return "dfpc"
+    return "pfc" if controller.startswith("pfc") else "dfpc"
 
 
 @dataclass(frozen=True)
@@ -166,7 +168,8 @@ def measured_plan(stack: ControlStack, controllers: Sequence[str], steps: int = 
     measured: dict[str, dict[str, float]] = {}
     for group in groups:
         bench = thesis_chain(stack) if group == "dfpc-tfm" else stack
-        bench = replace(bench, controller=replace(bench.controller, kind="pd" if group == "pd" else "dfpc"))
+        kind = group if group in ("pd", "pfc") else "dfpc"
+        bench = replace(bench, controller=replace(bench.controller, kind=kind))
         if bench.models is not None:
             bench.models.predictor.warm_up(bench.graphs())  # export and compile before timing
         samples = time_control_step(bench.loop(), stream)

@@ -15,11 +15,14 @@ from workstation.experiment.metrics import TrialMetrics, standard_error, summari
 
 # Every row the experiment can run, in table order (docs/experiments.md, "Rows"): the three
 # controllers of the thesis, d-FPC's ablations (workstation/control/controllers.py), the thesis's
-# chain (TFM -> CLM -> d-FPC, whatever the folder's d-FPC reads by default) and the oracle rows
-# (the law on the sim's own future in place of the learned forward model).
+# chain (TFM -> CLM -> d-FPC, whatever the folder's d-FPC reads by default), the oracle rows
+# (the law on the sim's own future in place of the learned forward model), and PFC on the
+# folder's turn model with its ablations (workstation/control/pfc.py).
 ABLATION_ROWS = ("pd-rate", "dfpc-rate", "dfpc-pred")
 ORACLE_ROWS = ("dfpc-oracle", "pd-rate-oracle", "dfpc-rate-oracle", "dfpc-pred-oracle")
-CONTROLLERS = ("open-loop", "pd", "dfpc", *ABLATION_ROWS, "dfpc-tfm", *ORACLE_ROWS)
+# PFC on the folder's turn model and its ablations (workstation/control/pfc.py)
+PFC_ROWS = ("pfc", "pfc-fixed-gain", "pfc-no-drift")
+CONTROLLERS = ("open-loop", "pd", "dfpc", *ABLATION_ROWS, "dfpc-tfm", *ORACLE_ROWS, *PFC_ROWS)
 THESIS_CHAIN = "dfpc-tfm"
 
 

@@ -31,11 +31,14 @@ NAMES = {"open-loop": "Open-loop", "pd": "PD", "dfpc": "d-FPC",
          "pd-rate": "No prediction (PD + d-FPC's velocity)", "dfpc-rate": "Rate only",
          "dfpc-pred": "Prediction only", "dfpc-tfm": "Thesis chain (TFM -> CLM -> d-FPC)",
          "dfpc-oracle": "d-FPC (oracle)", "pd-rate-oracle": "No prediction (oracle)",
-         "dfpc-rate-oracle": "Rate only (oracle)", "dfpc-pred-oracle": "Prediction only (oracle)"}
+         "dfpc-rate-oracle": "Rate only (oracle)", "dfpc-pred-oracle": "Prediction only (oracle)",
+         "pfc": "PFC (turn model)", "pfc-fixed-gain": "PFC, one gain for every state",
+         "pfc-no-drift": "PFC, no drift forecast"}
 SHORT = {"open-loop": "open loop", "pd": "PD", "dfpc": "d-FPC", "pd-rate": "no prediction",
          "dfpc-rate": "rate only", "dfpc-pred": "prediction only", "dfpc-tfm": "thesis chain",
          "dfpc-oracle": "oracle", "pd-rate-oracle": "no prediction (oracle)",
-         "dfpc-rate-oracle": "rate only (oracle)", "dfpc-pred-oracle": "prediction only (oracle)"}
+         "dfpc-rate-oracle": "rate only (oracle)", "dfpc-pred-oracle": "prediction only (oracle)",
+         "pfc": "PFC", "pfc-fixed-gain": "PFC one gain", "pfc-no-drift": "PFC no drift"}
 
 
 def load_thesis(path: Path | None = None) -> dict[str, Any]:

@@ -43,7 +43,8 @@ CLM_FILE = "clm.pt"
 SCALER_FILE = "scalers.json"
 DRIFT_FILE = "drift.pt"
 CONTROLLER_FILE = "controller.toml"
-SIGNED_FILES = (TFM_FILE, CLM_FILE, SCALER_FILE, DRIFT_FILE, CONTROLLER_FILE)
+TURN_FILE = "turn.json"  # the PFC's turn model (workstation/control/pfc.py), optional
+SIGNED_FILES = (TFM_FILE, CLM_FILE, SCALER_FILE, DRIFT_FILE, CONTROLLER_FILE, TURN_FILE)
 
 
 __all__ = ["DEFAULT_MODEL_DIR", "ModelBundle", "ModelFolderError", "load_model_folder", "save_model_folder"]
@@ -103,13 +104,14 @@ def _save_pt(path: Path, payload: dict[str, Any]) -> None:
 def save_model_folder(directory: str | Path, tfm: TFM | None = None, clm: CLM | None = None,
                       scaler: PoseScaler | None = None, *, half: bool = False,
                       meta: Mapping[str, Any] | None = None, drift: DriftHead | None = None,
-                      controller_toml: str | None = None) -> Path:
+                      controller_toml: str | None = None, turn_json: str | None = None) -> Path:
     """Write the given parts into ``directory`` (created if needed) and re-sign the manifest.
 
     Parts not given are kept if the folder has them, so the TFM and the CLM can be
     trained separately into the same folder. A TFM needs its scaler: pass it, or have
     one in the folder already. ``meta`` (JSON-serialisable) replaces the manifest's.
-    ``controller_toml`` is the text of the gains the models were tuned with (controller.toml).
+    ``controller_toml`` is the text of the gains the models were tuned with (controller.toml),
+    ``turn_json`` that of the PFC's turn model (turn.json).
     """
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
@@ -127,6 +129,8 @@ def save_model_folder(directory: str | Path, tfm: TFM | None = None, clm: CLM | 
         _atomic_write(d / SCALER_FILE, scaler.to_json().encode())
     if controller_toml is not None:
         _atomic_write(d / CONTROLLER_FILE, controller_toml.encode())
+    if turn_json is not None:
+        _atomic_write(d / TURN_FILE, turn_json.encode())
     old_meta: Any = None
     if (d / MANIFEST).is_file():
         try:
@@ -282,6 +286,15 @@ def controller_tables_path(directory: str | Path) -> Path | None:
     if CONTROLLER_FILE not in manifest["files"] and not (d / CONTROLLER_FILE).is_file():
         return None
     return _check_file(d, manifest, CONTROLLER_FILE, "the gains the models were tuned with")
+
+
+def turn_model_path(directory: str | Path) -> Path | None:
+    """The folder's turn model (turn.json), checked against the manifest; None when it has none."""
+    d = Path(directory)
+    manifest = _read_manifest(d)
+    if TURN_FILE not in manifest["files"] and not (d / TURN_FILE).is_file():
+        return None
+    return _check_file(d, manifest, TURN_FILE, "the PFC's turn model")
 
 
 def bundle_from_modules(tfm: TFM, clm: CLM, scaler: PoseScaler) -> ModelBundle:
