@@ -98,6 +98,15 @@ def test_the_ordering_and_the_sweep_summary() -> None:
     assert rows[1]["controllers"]["dfpc"]["max_disp_mean"] == pytest.approx(0.25)
     table = sweep_table(rows)
     assert "`sim.friction=1`" in table and "**no**" in table and "| yes |" in table
+    assert "PFC" not in table and rows[0]["pfc_ordering_holds"] is None
+    # a sweep of PFC: its own columns and ordering, and none of d-FPC's
+    pfc = [trial(c, 0, sliding(d), variant="sim.friction=0.3") for c, d in
+           (("open-loop", 0.3), ("pd", 0.2), ("pfc", 0.15))]
+    rows = sweep_rows(pfc, ["sim.friction=0.3"])
+    assert rows[0]["pfc_ordering_holds"] is True and rows[0]["ordering_holds"] is None
+    table = sweep_table(rows)
+    assert "| PFC − PD max disp. |" in table and "d-FPC" not in table
+    assert "| -0.050 ± 0.000 |" in table and table.rstrip().endswith("| yes |")
 
 
 def test_tables_carry_the_paired_rows_the_gamma_table_and_the_notes() -> None:

@@ -291,3 +291,33 @@ def test_run_ends_cleanly_on_sigterm(fakes: Fakes, tmp_path: Path) -> None:
     assert all(t.controller == "open-loop" and t.s_t is None for t in fakes.telemetry)
     rec = read_rrd(rrd)  # flushed and closed: readable to the end
     assert "/finger0/image" in rec and "/ctrl/yaw/command" in rec
+
+
+def test_run_pfc_plans_on_the_folder_s_turn_model_and_refuses_a_folder_without_one(
+        fakes: Fakes, model_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """`run --controller pfc` needs the folder's turn.json; with one (a turn that moves the stem
+    towards the tip, growing over 36 frames) it acts on the stem in contact."""
+    import shutil
+
+    from workstation.cli import main
+    from workstation.control.pfc import FEATURES, TurnModel
+    from workstation.models.folder import save_model_folder
+
+    assert main(["run", "--controller", "pfc", "--model", str(model_dir), "--backend", "eager",
+                 "--duration-s", "1", *connection(fakes.port)]) == 2
+    assert "needs a model folder with a turn model" in capsys.readouterr().err
+    folder = tmp_path / "with-turn"
+    shutil.copytree(model_dir, folder)
+    n = len(FEATURES)
+    weights = np.zeros((36, 2 * n))
+    weights[:, 0] = np.linspace(0.0, 0.02, 36)  # a drift towards the tip
+    weights[:, n] = np.linspace(0.001, 0.04, 36)  # and the turn's gain
+    save_model_folder(folder, turn_json=TurnModel(weights, np.eye(n)[0], False).to_json())
+    wait_until(lambda: fakes.finger.published > 3, 10, "the fake finger to publish")
+    assert main(["run", "--controller", "pfc", "--model", str(folder), "--backend", "eager",
+                 "--threads", "1", "--duration-s", "4", *connection(fakes.port)]) == 0
+    tele = list(fakes.telemetry)
+    contact = [t for t in tele if t.in_contact and t.s_t is not None]
+    assert contact and all(t.controller == "pfc" for t in tele)
+    # the drift and the turn both push the stem tipwards: the plan turns against it
+    assert any(abs(c.yaw_rate_rad_s) > 1e-3 for c in fakes.bridge.commands)

@@ -117,16 +117,16 @@ def gamma_rows(results: Sequence[TrialResult], gammas: Sequence[float]) -> list[
     return rows
 
 
-def ordering_holds(results: Sequence[TrialResult]) -> bool | None:
-    """d-FPC below PD below open loop in mean max displacement and in mean slips; None when one
-    of the three did not run."""
+def ordering_holds(results: Sequence[TrialResult], law: str = "dfpc") -> bool | None:
+    """``law`` (d-FPC, or PFC) below PD below open loop in mean max displacement and in mean
+    slips; None when one of the three did not run."""
     means: dict[str, tuple[float, float]] = {}
-    for c in ("dfpc", "pd", "open-loop"):
+    for c in (law, "pd", "open-loop"):
         trials = [r for r in results if r.spec.controller == c]
         if not trials:
             return None
         means[c] = (float(np.mean([max_disp(r) for r in trials])), float(np.mean([slips(r) for r in trials])))
-    return all(means["dfpc"][i] < means["pd"][i] < means["open-loop"][i] for i in (0, 1))
+    return all(means[law][i] < means["pd"][i] < means["open-loop"][i] for i in (0, 1))
 
 
 def sweep_rows(results: Sequence[TrialResult], variants: Sequence[str]) -> list[dict[str, Any]]:
@@ -136,7 +136,8 @@ def sweep_rows(results: Sequence[TrialResult], variants: Sequence[str]) -> list[
     for v in variants:
         trials = [r for r in results if r.spec.variant == v]
         controllers = present(trials)
-        row: dict[str, Any] = {"variant": v, "ordering_holds": ordering_holds(trials), "controllers": {}}
+        row: dict[str, Any] = {"variant": v, "ordering_holds": ordering_holds(trials),
+                               "pfc_ordering_holds": ordering_holds(trials, "pfc"), "controllers": {}}
         for c in controllers:
             mine = [r for r in trials if r.spec.controller == c]
             row["controllers"][c] = {

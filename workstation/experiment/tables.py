@@ -169,23 +169,32 @@ def gamma_table(results: Sequence[TrialResult], gammas: Sequence[float]) -> str 
 
 
 def sweep_table(rows: Sequence[dict[str, Any]]) -> str:
-    """The robustness sweep (analysis.sweep_rows): open loop, PD and d-FPC per plant variant,
-    zones pooled, with d-FPC − PD paired."""
-    head = ["Plant", "open loop max disp. / slips", "PD max disp. / slips", "d-FPC max disp. / slips",
-            "d-FPC − PD max disp.", "d-FPC − PD slips", "d-FPC < PD < open loop"]
+    """The robustness sweep (analysis.sweep_rows): open loop, PD and the predictive laws that ran
+    (d-FPC, PFC; d-FPC's columns when neither did) per plant variant, zones pooled, each law
+    − PD paired, and whether law < PD < open loop."""
+    laws = [c for c in ("dfpc", "pfc") if any(c in row["controllers"] for row in rows)] or ["dfpc"]
+    head = ["Plant", "open loop max disp. / slips", "PD max disp. / slips"]
+    for law in laws:
+        name = SHORT[law]
+        head += [f"{name} max disp. / slips", f"{name} − PD max disp.", f"{name} − PD slips",
+                 f"{name} < PD < open loop"]
     lines = ["**Robustness sweep: one plant field at a time, zones pooled, mean ± s.e.; the same "
              "scenes for every value**", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+
+    def means(row: dict[str, Any], c: str) -> str:
+        m = row["controllers"].get(c)
+        return (f"{m['max_disp_mean']:.3f} ± {m['max_disp_se']:.3f} / {m['slip_mean']:.1f} ± "
+                f"{m['slip_se']:.1f}" if m else "-")
+
     for row in rows:
-        cells = [f"`{row['variant']}`"]
-        for c in ("open-loop", "pd", "dfpc"):
-            m = row["controllers"].get(c)
-            cells.append(f"{m['max_disp_mean']:.3f} ± {m['max_disp_se']:.3f} / {m['slip_mean']:.1f} ± "
-                         f"{m['slip_se']:.1f}" if m else "-")
-        pair = next((p for p in row["paired"] if (p["a"], p["b"]) == ("dfpc", "pd")), None)
-        cells += ([_pm(pair["max_disp_diff"], pair["max_disp_diff_se"], 3),
-                   _pm(pair["slip_diff"], pair["slip_diff_se"], 1)] if pair else ["-", "-"])
-        holds = row["ordering_holds"]
-        cells.append("-" if holds is None else ("yes" if holds else "**no**"))
+        cells = [f"`{row['variant']}`", means(row, "open-loop"), means(row, "pd")]
+        for law in laws:
+            cells.append(means(row, law))
+            pair = next((p for p in row["paired"] if (p["a"], p["b"]) == (law, "pd")), None)
+            cells += ([_pm(pair["max_disp_diff"], pair["max_disp_diff_se"], 3),
+                       _pm(pair["slip_diff"], pair["slip_diff_se"], 1)] if pair else ["-", "-"])
+            holds = row.get("ordering_holds" if law == "dfpc" else "pfc_ordering_holds")
+            cells.append("-" if holds is None else ("yes" if holds else "**no**"))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
