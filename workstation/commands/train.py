@@ -203,7 +203,7 @@ def _run_turn(args: argparse.Namespace) -> int:
     """Fit the turn model on ``--samples`` and sign it into the model folder ``--out``."""
     from protocol.settings import ConfigError
     from workstation.learning.turn import SamplesError, fit_turn, load_samples
-    from workstation.models.folder import MANIFEST, ModelFolderError, load_model_folder, save_model_folder
+    from workstation.models.folder import ModelFolderError, load_model_folder, save_model_folder
 
     if args.data is not None:
         raise ConfigError("train turn: it fits on --samples FILE,FILE, not --data")
@@ -212,11 +212,10 @@ def _run_turn(args: argparse.Namespace) -> int:
         raise ConfigError("train turn: --samples FILE,FILE is required (studies/turn_model.py record)")
     val_fraction = 0.2 if args.val_fraction is None else args.val_fraction
     try:
-        load_model_folder(args.out)  # a folder with the TFM and CLM whose readings labelled the samples
+        bundle = load_model_folder(args.out)  # the TFM and CLM whose readings labelled the samples
         samples = load_samples(paths)
         model, report = fit_turn(samples, ridge=args.ridge, val_fraction=val_fraction, seed=args.seed)
-        manifest = json.loads((args.out / MANIFEST).read_text())
-        meta = dict(manifest.get("meta") or {})
+        meta = dict(bundle.meta or {})
         meta["turn"] = {k: v for k, v in report.items() if k not in ("r2_left_out", "gain_at_mean_state")}
         meta["turn"]["command"] = (f"tfm-workstation train turn --samples {args.samples} --ridge "
                                    f"{args.ridge:g} --val-fraction {val_fraction:g} --seed {args.seed}")

@@ -244,11 +244,10 @@ def load_clm(directory: str | Path) -> CLM:
 
 def load_drift(directory: str | Path) -> DriftHead | None:
     """The folder's drift head, or None when it has none (it is optional)."""
-    d = Path(directory)
-    manifest = _read_manifest(d)
-    if DRIFT_FILE not in manifest["files"] and not (d / DRIFT_FILE).is_file():
+    path = _optional_file(directory, DRIFT_FILE, "the drift head")
+    if path is None:
         return None
-    head = _load_module(_check_file(d, manifest, DRIFT_FILE, "the drift head"), "drift")
+    head = _load_module(path, "drift")
     assert isinstance(head, DriftHead)
     return head
 
@@ -279,22 +278,24 @@ def load_model_folder(directory: str | Path) -> ModelBundle:
                        drift_digest=drift_digest)
 
 
-def controller_tables_path(directory: str | Path) -> Path | None:
-    """The folder's controller.toml, checked against the manifest; None when it has none."""
+def _optional_file(directory: str | Path, name: str, what: str) -> Path | None:
+    """An optional file of the folder, checked against the manifest; None when it has none
+    (neither listed nor present)."""
     d = Path(directory)
     manifest = _read_manifest(d)
-    if CONTROLLER_FILE not in manifest["files"] and not (d / CONTROLLER_FILE).is_file():
+    if name not in manifest["files"] and not (d / name).is_file():
         return None
-    return _check_file(d, manifest, CONTROLLER_FILE, "the gains the models were tuned with")
+    return _check_file(d, manifest, name, what)
+
+
+def controller_tables_path(directory: str | Path) -> Path | None:
+    """The folder's controller.toml, checked against the manifest; None when it has none."""
+    return _optional_file(directory, CONTROLLER_FILE, "the gains the models were tuned with")
 
 
 def turn_model_path(directory: str | Path) -> Path | None:
     """The folder's turn model (turn.json), checked against the manifest; None when it has none."""
-    d = Path(directory)
-    manifest = _read_manifest(d)
-    if TURN_FILE not in manifest["files"] and not (d / TURN_FILE).is_file():
-        return None
-    return _check_file(d, manifest, TURN_FILE, "the PFC's turn model")
+    return _optional_file(directory, TURN_FILE, "the PFC's turn model")
 
 
 def bundle_from_modules(tfm: TFM, clm: CLM, scaler: PoseScaler) -> ModelBundle:
